@@ -1,0 +1,5 @@
+import sys
+
+from evgrasp.cli import main
+
+sys.exit(main())

@@ -1,0 +1,194 @@
+"""The HDF5 frames file (REFERENCE section 4): the contract between encode/import and training.
+
+Layout: ``frames`` uint8 (N, C, H, W), one chunk per frame; ``t_start_us``/``t_end_us`` int64 (N,);
+``recording`` int32 (N,) index into the attribute ``sources``; ``labels/class_id`` int32 (N,)
+(-1 = unlabelled); ``labels/bbox`` float32 (N, 4) axis-aligned box of the frame's first grasp
+rectangle (NaN when unlabelled); ``labels/grasps`` float32 (M, 4, 2) and
+``labels/grasp_offsets`` int64 (N+1,). File attributes: ``channels``, ``classes``, ``width``,
+``height``, ``window_us``, ``stride_us``, encoder parameters, ``sources``, ``evgrasp_version``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from evgrasp import __version__
+from evgrasp.errors import FormatError
+from evgrasp.labels import rect_to_bbox
+
+COMPRESSION = "lzf"  # built into h5py: any HDF5 reader with h5py opens the file without plugins
+
+
+class FramesWriter:
+    """Append frames with their labels to a new frames file; call :meth:`close` to finish.
+
+    Class names are mapped to ids in the order of ``classes`` (if given) and then of first
+    appearance. Write to a temporary path (see :func:`evgrasp.utils.atomic_output`).
+    """
+
+    def __init__(self, path: str | os.PathLike, channels: Sequence[str], sensor_size: tuple[int, int],
+                 frame_size: tuple[int, int] | None = None, classes: Sequence[str] = (),
+                 attrs: dict[str, Any] | None = None, compression: str | None = COMPRESSION):
+        self.path = Path(path)
+        self.channels = list(channels)
+        self.sensor_size = (int(sensor_size[0]), int(sensor_size[1]))
+        w, h = frame_size or self.sensor_size
+        self.classes: list[str] = list(classes)
+        self._class_index = {c: i for i, c in enumerate(self.classes)}
+        self.attrs = dict(attrs or {})
+        self.sources: list[str] = []
+        self._f = h5py.File(self.path, "w")
+        c = len(self.channels)
+        self._frames = self._f.create_dataset("frames", (0, c, h, w), np.uint8, maxshape=(None, c, h, w),
+                                              chunks=(1, c, h, w), compression=compression)
+        mk = self._f.create_dataset
+        self._t0 = mk("t_start_us", (0,), np.int64, maxshape=(None,), chunks=(4096,))
+        self._t1 = mk("t_end_us", (0,), np.int64, maxshape=(None,), chunks=(4096,))
+        self._rec = mk("recording", (0,), np.int32, maxshape=(None,), chunks=(4096,))
+        g = self._f.create_group("labels")
+        self._cls = g.create_dataset("class_id", (0,), np.int32, maxshape=(None,), chunks=(4096,))
+        self._bbox = g.create_dataset("bbox", (0, 4), np.float32, maxshape=(None, 4), chunks=(4096, 4))
+        self._grasps = g.create_dataset("grasps", (0, 4, 2), np.float32, maxshape=(None, 4, 2),
+                                        chunks=(4096, 4, 2))
+        self._offsets: list[int] = [0]
+
+    def __len__(self) -> int:
+        return self._frames.shape[0]
+
+    def add_source(self, name: str) -> int:
+        """Register a source recording; returns its index for :meth:`append`."""
+        self.sources.append(str(name))
+        return len(self.sources) - 1
+
+    def class_id(self, name: str | None) -> int:
+        if name is None:
+            return -1
+        if name not in self._class_index:
+            self._class_index[name] = len(self.classes)
+            self.classes.append(name)
+        return self._class_index[name]
+
+    def append(self, frames: np.ndarray, t_start_us: np.ndarray, t_end_us: np.ndarray,
+               class_names: Sequence[str | None] | None = None,
+               grasps: Sequence[np.ndarray] | None = None, recording: int = 0) -> None:
+        """Append n frames (n, C, H, W) with their windows and, optionally, labels.
+
+        ``grasps[i]`` holds frame i's (K, 4, 2) rectangles (K = 0 when it has none).
+        """
+        frames = np.asarray(frames, np.uint8)
+        n = len(frames)
+        if n == 0:
+            return
+        class_names = list(class_names) if class_names is not None else [None] * n
+        grasps = list(grasps) if grasps is not None else [np.zeros((0, 4, 2), np.float32)] * n
+        ids = np.array([self.class_id(c) for c in class_names], np.int32)
+        bbox = np.full((n, 4), np.nan, np.float32)
+        flat = []
+        for i, g in enumerate(grasps):
+            g = np.asarray(g, np.float32).reshape(-1, 4, 2)
+            if len(g) and ids[i] >= 0:
+                bbox[i] = rect_to_bbox(g[:1])[0]
+                flat.append(g)
+            else:
+                g = g[:0]
+            self._offsets.append(self._offsets[-1] + len(g))
+        k = len(self)
+        for ds, val in ((self._frames, frames), (self._t0, t_start_us), (self._t1, t_end_us),
+                        (self._rec, np.full(n, recording, np.int32)), (self._cls, ids), (self._bbox, bbox)):
+            ds.resize(k + n, axis=0)
+            ds[k:] = val
+        if flat:
+            flat_arr = np.concatenate(flat)
+            m = self._grasps.shape[0]
+            self._grasps.resize(m + len(flat_arr), axis=0)
+            self._grasps[m:] = flat_arr
+
+    def close(self) -> None:
+        if not self._f.id.valid:
+            return
+        self._f["labels"].create_dataset("grasp_offsets", data=np.asarray(self._offsets, np.int64))
+        a = self._f.attrs
+        a["channels"] = self.channels
+        a["classes"] = self.classes
+        a["width"], a["height"] = self.sensor_size
+        a["sources"] = self.sources
+        a["evgrasp_version"] = __version__
+        for key, val in self.attrs.items():
+            a[key] = json.dumps(val) if isinstance(val, dict) else val
+        self._f.close()
+
+    def __enter__(self) -> FramesWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if exc[0] is None:
+            self.close()
+        else:
+            self._f.close()
+
+
+def _str_list(value: Any) -> list[str]:
+    if isinstance(value, (str, bytes)):
+        value = [value]
+    return [v.decode() if isinstance(v, bytes) else str(v) for v in np.atleast_1d(value)]
+
+
+@dataclass(frozen=True)
+class FramesMeta:
+    """What a frames file holds, read and checked without loading any frame."""
+
+    path: Path
+    n_frames: int
+    channels: list[str]
+    classes: list[str]
+    sensor_size: tuple[int, int]
+    frame_shape: tuple[int, int, int]
+    n_labelled: int
+    attrs: dict[str, Any] = field(default_factory=dict)
+
+
+REQUIRED = ("frames", "t_start_us", "t_end_us", "labels/class_id", "labels/bbox",
+            "labels/grasps", "labels/grasp_offsets")
+
+
+def read_meta(path: str | os.PathLike) -> FramesMeta:
+    """Open a frames file and check the contract; a file that breaks it is a :class:`FormatError`."""
+    path = Path(path)
+    if not path.is_file():
+        raise FormatError(path, "no such frames file")
+    try:
+        with h5py.File(path, "r") as f:
+            missing = [k for k in REQUIRED if k not in f]
+            if missing:
+                raise FormatError(path, f"not an evgrasp frames file (missing {', '.join(missing)})")
+            frames = f["frames"]
+            if frames.ndim != 4 or frames.dtype != np.uint8:
+                raise FormatError(path, "dataset 'frames' must be uint8 (N, C, H, W)")
+            n = frames.shape[0]
+            for k in REQUIRED[1:5]:
+                if f[k].shape[0] != n:
+                    raise FormatError(path, f"dataset '{k}' has {f[k].shape[0]} rows for {n} frames")
+            if f["labels/grasp_offsets"].shape != (n + 1,):
+                raise FormatError(path, "dataset 'labels/grasp_offsets' must have N+1 entries")
+            attrs = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in f.attrs.items()}
+            channels = _str_list(f.attrs.get("channels", []))
+            if len(channels) != frames.shape[1]:
+                raise FormatError(path, f"attribute 'channels' names {len(channels)} channels, "
+                                        f"frames have {frames.shape[1]}")
+            classes = _str_list(f.attrs.get("classes", [])) if len(f.attrs.get("classes", [])) else []
+            ids = f["labels/class_id"][:]
+            if len(ids) and ids.max(initial=-1) >= len(classes):
+                raise FormatError(path, f"class id {int(ids.max())} but only {len(classes)} classes")
+            size = (int(f.attrs.get("width", frames.shape[3])), int(f.attrs.get("height", frames.shape[2])))
+            return FramesMeta(path, n, channels, classes, size, tuple(frames.shape[1:]),
+                              int((ids >= 0).sum()), attrs)
+    except OSError as exc:
+        raise FormatError(path, f"not a readable HDF5 file ({exc})") from None

@@ -1,0 +1,119 @@
+"""Grasp labels of a recording: the CSV contract of REFERENCE section 3.
+
+A CSV beside a recording, header ``t_us,class,x1,y1,x2,y2,x3,y3,x4,y4``, one row per oriented
+grasp rectangle (corners in sensor pixels, top-left origin, p1->p2 along the gripper's opening).
+Rows sharing ``t_us`` are several valid grasps at that moment.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from evgrasp.errors import FormatError
+
+HEADER = ["t_us", "class", "x1", "y1", "x2", "y2", "x3", "y3", "x4", "y4"]
+#: default tolerance between a window's end and the latest label time before it
+DEFAULT_TOLERANCE_US = 20_000
+
+
+@dataclass(frozen=True)
+class GraspLabels:
+    """All label rows of one recording, sorted by time.
+
+    ``t_us`` (M,) int64, ``class_names`` list of M str, ``rects`` (M, 4, 2) float32 corners.
+    """
+
+    t_us: np.ndarray
+    class_names: list[str]
+    rects: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.t_us)
+
+    def classes(self) -> list[str]:
+        """Distinct class names in order of first appearance."""
+        return list(dict.fromkeys(self.class_names))
+
+    def for_window(self, t_end_us: int, tolerance_us: int = DEFAULT_TOLERANCE_US
+                   ) -> tuple[str | None, np.ndarray]:
+        """Class name and (K, 4, 2) rectangles labelling a window that ends at ``t_end_us``.
+
+        The labels are those of the latest time ``<= t_end_us``, if it is within ``tolerance_us``
+        of the window's end; otherwise ``(None, empty)``: the window is unlabelled.
+        """
+        i = int(np.searchsorted(self.t_us, t_end_us, side="right"))
+        if i == 0:
+            return None, np.zeros((0, 4, 2), np.float32)
+        t = self.t_us[i - 1]
+        if t_end_us - t > tolerance_us:
+            return None, np.zeros((0, 4, 2), np.float32)
+        j = int(np.searchsorted(self.t_us, t, side="left"))
+        return self.class_names[j], self.rects[j:i]
+
+
+def rect_to_bbox(rects: np.ndarray) -> np.ndarray:
+    """Axis-aligned box (x_min, y_min, x_max, y_max) of each (4, 2) rectangle: (K, 4) float32."""
+    rects = np.asarray(rects, np.float32).reshape(-1, 4, 2)
+    return np.concatenate([rects.min(axis=1), rects.max(axis=1)], axis=1).astype(np.float32)
+
+
+def read_labels_csv(path: str | os.PathLike, sensor_size: tuple[int, int] | None = None) -> GraspLabels:
+    """Parse a labels CSV; any row that does not parse is a :class:`FormatError` naming the row.
+
+    With ``sensor_size`` (width, height), a corner outside ``[0, width] x [0, height]`` is an error.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise FormatError(path, f"cannot read labels: {exc}") from None
+    rows = list(csv.reader(text.splitlines()))
+    if not rows or [c.strip() for c in rows[0]] != HEADER:
+        raise FormatError(path, f"row 1: header must be {','.join(HEADER)}")
+    ts, names, rects = [], [], []
+    for n, row in enumerate(rows[1:], start=2):
+        if not row or all(not c.strip() for c in row):
+            continue
+        if len(row) != len(HEADER):
+            raise FormatError(path, f"row {n}: expected {len(HEADER)} fields, found {len(row)}")
+        try:
+            t = int(row[0])
+        except ValueError:
+            raise FormatError(path, f"row {n}: t_us {row[0]!r} is not an integer") from None
+        name = row[1].strip()
+        if not name:
+            raise FormatError(path, f"row {n}: empty class name")
+        try:
+            corners = np.array([float(v) for v in row[2:]], np.float64).reshape(4, 2)
+        except ValueError:
+            raise FormatError(path, f"row {n}: a corner is not a number") from None
+        if not np.all(np.isfinite(corners)):
+            raise FormatError(path, f"row {n}: a corner is not finite")
+        if sensor_size is not None:
+            w, h = sensor_size
+            if (corners[:, 0].min() < 0 or corners[:, 0].max() > w
+                    or corners[:, 1].min() < 0 or corners[:, 1].max() > h):
+                raise FormatError(path, f"row {n}: rectangle outside the {w} x {h} sensor")
+        ts.append(t)
+        names.append(name)
+        rects.append(corners)
+    t_arr = np.asarray(ts, np.int64)
+    order = np.argsort(t_arr, kind="stable")
+    rect_arr = np.asarray(rects, np.float32).reshape(-1, 4, 2)[order]
+    return GraspLabels(t_arr[order], [names[i] for i in order], rect_arr)
+
+
+def write_labels_csv(path: str | os.PathLike, t_us: np.ndarray, class_names: list[str],
+                     rects: np.ndarray) -> None:
+    """Write label rows (one per rectangle); corners are written with 2 decimals."""
+    rects = np.asarray(rects, np.float64).reshape(-1, 4, 2)
+    with open(path, "w", newline="", encoding="utf-8") as f:
+        w = csv.writer(f)
+        w.writerow(HEADER)
+        for t, name, r in zip(t_us, class_names, rects, strict=True):
+            w.writerow([int(t), name, *(f"{v:.2f}" for v in r.reshape(-1))])
