@@ -1,0 +1,101 @@
+"""``evgrasp import egrasp|neurograsp DIR OUT.h5``: convert a dataset release into a frames file."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def _channels(text: str) -> tuple[str, ...]:
+    names = tuple(n.strip() for n in text.split(","))
+    if not all(names) or len(set(n.lower() for n in names)) != len(names):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected distinct comma-separated names")
+    return names
+
+
+def _window(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a positive number of microseconds")
+    return value
+
+
+def _common(p: argparse.ArgumentParser, window_help: str) -> None:
+    p.add_argument("dir", metavar="DIR", help="the release folder")
+    p.add_argument("out", metavar="OUT.h5", help="frames file to write")
+    p.add_argument("--channels", type=_channels, metavar="A,B,...",
+                   help="channel folders to stack, in this order (default: frequency,sae,lif, "
+                        "those present); with image files: names for the image's planes "
+                        "(default gray, or red,green,blue)")
+    p.add_argument("--grayscale", action="store_true",
+                   help="read image files as one grayscale channel even if they are colour")
+    p.add_argument("--size", metavar="WxH",
+                   help="expected frame size, e.g. 346x260; another size is an error")
+    p.add_argument("--window-us", type=_window, metavar="US", help=window_help)
+    p.add_argument("--allow-unlabelled", action="store_true",
+                   help="import frames without annotation as unlabelled (class -1) instead of "
+                        "failing")
+    p.add_argument("--force", action="store_true", help="overwrite OUT.h5 if it exists")
+    p.add_argument("--quiet", action="store_true", help="no progress bar, no summary line")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``import`` with its ``egrasp`` and ``neurograsp`` subcommands."""
+    from evgrasp.cli import OneLineParser
+
+    imp = subparsers.add_parser("import", help="convert an E-Grasp or Neuro-Grasp release "
+                                               "into a frames file")
+    sub = imp.add_subparsers(dest="dataset", metavar="DATASET", parser_class=OneLineParser)
+
+    def no_dataset(args: argparse.Namespace) -> int:
+        imp.print_help()
+        return 2
+
+    imp.set_defaults(func=no_dataset)
+    eg = sub.add_parser("egrasp", help="E-Grasp: DIR/<object>/[<sequence>/]{frequency,sae,lif}/"
+                                       "NNNNNN.png + annotations/NNNNNN.txt")
+    _common(eg, "window of each frame in microseconds (default 20000, E-Grasp's 20 ms)")
+    eg.set_defaults(func=run_egrasp)
+    ng = sub.add_parser("neurograsp", help="Neuro-Grasp: DIR/Images_dvs_bg/NNNNNN.png + "
+                                           "DIR/Annotations*/NNNNNN.txt")
+    _common(ng, "window of each frame in microseconds (default: unknown, not recorded)")
+    ng.add_argument("--images", metavar="NAME",
+                    help="frame folder under DIR (default: the Images* folder, preferring "
+                         "Images_dvs_bg)")
+    ng.add_argument("--annotations", metavar="NAME",
+                    help="annotation folder under DIR (default: the Annotations* folder)")
+    ng.set_defaults(func=run_neurograsp)
+
+
+def _options(args: argparse.Namespace):
+    from evgrasp.importers.common import ImportOptions, parse_size
+
+    return ImportOptions(channels=args.channels, grayscale=args.grayscale,
+                         size=parse_size(args.size) if args.size else None,
+                         allow_unlabelled=args.allow_unlabelled, window_us=args.window_us,
+                         force=args.force, quiet=args.quiet)
+
+
+def _report(summary: dict, out: str, quiet: bool) -> int:
+    if not quiet:
+        w, h = summary["size"]
+        print(f"{out}: {summary['frames']} frames ({summary['labelled']} labelled, "
+              f"{summary['rects']} grasp rectangles), {summary['classes']} classes, "
+              f"{w} x {h}, channels {','.join(summary['channels'])}")
+    return 0
+
+
+def run_egrasp(args: argparse.Namespace) -> int:
+    from evgrasp.importers import import_egrasp
+
+    return _report(import_egrasp(args.dir, args.out, _options(args)), args.out, args.quiet)
+
+
+def run_neurograsp(args: argparse.Namespace) -> int:
+    from evgrasp.importers import import_neurograsp
+
+    summary = import_neurograsp(args.dir, args.out, _options(args), images=args.images,
+                                annotations=args.annotations)
+    return _report(summary, args.out, args.quiet)
