@@ -1,0 +1,114 @@
+"""``evgrasp encode`` (recordings -> HDF5 frames file) and ``evgrasp show`` (frames -> images)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import warnings
+from pathlib import Path
+
+from evgrasp.errors import EvgraspError
+from evgrasp.utils import stderr_is_terminal
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    enc = subparsers.add_parser(
+        "encode", help="encode recordings into an HDF5 frames file (frequency, SAE, LIF)",
+        description="Encode INPUT (a recording, or a directory of .aedat/.aedat3/.aedat4/.npy "
+                    "recordings) into OUTPUT.h5: one frame per window, labels from NAME.csv "
+                    "beside each recording, class order from classes.txt if present.")
+    enc.add_argument("input", type=Path, metavar="INPUT")
+    enc.add_argument("output", type=Path, metavar="OUTPUT.h5")
+    enc.add_argument("--window-ms", type=float, default=20.0, help="window length (default 20)")
+    enc.add_argument("--stride-ms", type=float, default=None,
+                     help="start-to-start distance of windows (default: the window)")
+    enc.add_argument("--start-us", type=int, default=None,
+                     help="start of window 0 in microseconds (default: the first event)")
+    enc.add_argument("--channels", default="frequency,sae,lif",
+                     help="comma-separated encodings, in channel order (default frequency,sae,lif)")
+    enc.add_argument("--lif-leak", type=float, default=0.02, metavar="PER_MS",
+                     help="LIF leak per millisecond (default 0.02)")
+    enc.add_argument("--lif-weight", type=float, default=1.0, help="LIF input weight (default 1)")
+    enc.add_argument("--lif-threshold", type=float, default=1.2,
+                     help="LIF spike threshold (default 1.2)")
+    enc.add_argument("--lif-reset-radius", type=int, default=2, metavar="PX",
+                     help="a spike resets V within this many pixels (default 2: a 5 x 5 square)")
+    labels = enc.add_mutually_exclusive_group()
+    labels.add_argument("--labels", type=Path, default=None, metavar="FILE.csv",
+                        help="labels CSV of a single recording (default: INPUT's .csv beside it)")
+    labels.add_argument("--no-labels", action="store_true", help="attach no labels")
+    enc.add_argument("--label-tolerance-ms", type=float, default=20.0,
+                     help="latest label at most this long before a window's end (default 20)")
+    enc.add_argument("--jobs", type=int, default=1, metavar="N",
+                     help="recordings of a directory encoded in N processes (default 1)")
+    enc.add_argument("--chunk", type=int, default=1_000_000, metavar="N",
+                     help="events read per chunk (memory bound; default 1000000)")
+    enc.add_argument("--force", action="store_true", help="overwrite OUTPUT if it exists")
+    enc.add_argument("--quiet", action="store_true", help="no progress bar, no summary line")
+    enc.set_defaults(func=cmd_encode)
+
+    show = subparsers.add_parser(
+        "show", help="write frames as PNG images or an MP4 video, labels drawn",
+        description="Write frames of FRAMES.h5, channels side by side with the label's box and "
+                    "grasp rectangles, as OUT/frame_NNNNNN.png (OUT a directory) or as a video "
+                    "(OUT ending .mp4 or .avi).")
+    show.add_argument("frames", type=Path, metavar="FRAMES.h5")
+    show.add_argument("out", type=Path, metavar="OUT")
+    show.add_argument("--start", type=int, default=0, help="first frame (default 0)")
+    show.add_argument("--stop", type=int, default=None, help="stop before this frame (default: end)")
+    show.add_argument("--every", type=int, default=1, metavar="N", help="every Nth frame (default 1)")
+    show.add_argument("--fps", type=float, default=None,
+                      help="video frame rate (default: real time, 1 s / stride / N)")
+    show.add_argument("--scale", type=int, default=1, help="integer zoom (default 1)")
+    show.add_argument("--force", action="store_true", help="overwrite OUT if it exists")
+    show.add_argument("--quiet", action="store_true", help="no progress bar, no summary line")
+    show.set_defaults(func=cmd_show)
+
+
+def ms_to_us(name: str, ms: float | None) -> int | None:
+    """Milliseconds from the command line to whole microseconds."""
+    if ms is None:
+        return None
+    us = ms * 1000.0
+    if not abs(us - round(us)) < 1e-6:
+        raise EvgraspError(f"{name} {ms} ms is not a whole number of microseconds")
+    return int(round(us))
+
+
+def cmd_encode(args: argparse.Namespace) -> int:
+    from evgrasp.encode import EncoderConfig
+    from evgrasp.encode.encode_file import encode_file
+    from evgrasp.io import RecoveryWarning
+
+    cfg = EncoderConfig(window_us=ms_to_us("--window-ms", args.window_ms),
+                        stride_us=ms_to_us("--stride-ms", args.stride_ms), t0_us=args.start_us,
+                        channels=args.channels, lif_leak_per_ms=args.lif_leak,
+                        lif_weight=args.lif_weight, lif_threshold=args.lif_threshold,
+                        lif_reset_radius=args.lif_reset_radius)
+    if args.chunk < 1:
+        raise EvgraspError(f"--chunk must be at least 1, not {args.chunk}")
+    tolerance = ms_to_us("--label-tolerance-ms", args.label_tolerance_ms)
+    labels = None if args.no_labels else (args.labels or "auto")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore" if args.quiet else "always", RecoveryWarning)
+        summary = encode_file(args.input, args.output, cfg, labels=labels,
+                              label_tolerance_us=tolerance, force=args.force, jobs=args.jobs,
+                              progress=stderr_is_terminal() and not args.quiet,
+                              chunk_events=args.chunk)
+    if not args.quiet:
+        late = f", {summary.n_late} late events" if summary.n_late else ""
+        print(f"wrote {summary.output}: {summary.n_frames} frames ({summary.n_labelled} labelled) "
+              f"from {summary.n_events} events of {len(summary.sources)} recording(s){late} in "
+              f"{summary.seconds:.2f} s ({summary.events_per_s / 1e6:.1f} M events/s)")
+    return 0
+
+
+def cmd_show(args: argparse.Namespace) -> int:
+    from evgrasp.encode.show import show
+
+    n = show(args.frames, args.out, start=args.start, stop=args.stop, every=args.every,
+             fps=args.fps, scale=args.scale, force=args.force,
+             progress=stderr_is_terminal() and not args.quiet)
+    if not args.quiet:
+        print(f"wrote {args.out}: {n} frames", file=sys.stdout)
+    return 0

@@ -1,0 +1,301 @@
+"""Encode recordings into an HDF5 frames file (REFERENCE section 4), with their labels."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import h5py
+import numpy as np
+
+from evgrasp.encode.config import EncoderConfig
+from evgrasp.encode.stream import StreamEncoder
+from evgrasp.errors import EvgraspError, FormatError
+from evgrasp.framesfile import FramesWriter
+from evgrasp.labels import DEFAULT_TOLERANCE_US, GraspLabels, read_labels_csv
+from evgrasp.utils import atomic_output
+
+#: extensions of the recordings taken from a directory INPUT
+RECORDING_EXTENSIONS = (".aedat", ".aedat3", ".aedat4", ".npy")
+#: events per chunk read from a recording
+CHUNK_EVENTS = 1_000_000
+#: frames read back per block when a worker's result is appended
+COPY_BLOCK = 256
+
+
+@dataclass
+class EncodeSummary:
+    """What :func:`encode_file` wrote."""
+
+    output: Path
+    n_frames: int = 0
+    n_labelled: int = 0
+    n_events: int = 0
+    n_late: int = 0
+    sources: list[str] = field(default_factory=list)
+    seconds: float = 0.0
+
+    @property
+    def events_per_s(self) -> float:
+        return self.n_events / self.seconds if self.seconds > 0 else 0.0
+
+
+@dataclass(frozen=True)
+class _Source:
+    path: Path
+    sensor_size: tuple[int, int]
+    labels: GraspLabels | None
+
+
+def list_recordings(directory: str | os.PathLike) -> list[Path]:
+    """Every recording in ``directory`` (by extension), sorted by name."""
+    directory = Path(directory)
+    found = sorted(p for p in directory.iterdir()
+                   if p.is_file() and p.suffix.lower() in RECORDING_EXTENSIONS)
+    if not found:
+        raise EvgraspError(f"{directory}: no recordings ({', '.join(RECORDING_EXTENSIONS)}) in "
+                           "this directory")
+    return found
+
+
+def read_classes_txt(path: str | os.PathLike) -> list[str]:
+    """Class names, one per line (blank lines skipped); a repeated name is an error."""
+    path = Path(path)
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise FormatError(path, f"cannot read class names: {exc}") from None
+    names: list[str] = []
+    for n, line in enumerate(lines, start=1):
+        name = line.strip()
+        if not name:
+            continue
+        if name in names:
+            raise FormatError(path, f"line {n}: class {name!r} listed twice")
+        names.append(name)
+    return names
+
+
+def _plan(input_path: Path, labels: str | os.PathLike | None | Literal["auto"]
+          ) -> tuple[list[tuple[Path, Path | None]], list[str]]:
+    """(recording, labels CSV) pairs and the fixed class order, from a file or directory INPUT."""
+    from evgrasp.io import detect_format
+
+    if input_path.is_dir():
+        if labels not in ("auto", None):
+            raise EvgraspError("--labels names one CSV; a directory INPUT takes NAME.csv beside "
+                               "each recording")
+        recordings = list_recordings(input_path)
+        classes_file = input_path / "classes.txt"
+    else:
+        detect_format(input_path)  # a clear error for a missing or unknown file, before anything
+        recordings = [input_path]
+        classes_file = input_path.parent / "classes.txt"
+    pairs: list[tuple[Path, Path | None]] = []
+    for rec in recordings:
+        if labels == "auto":
+            csv = rec.with_suffix(".csv")
+            pairs.append((rec, csv if csv.is_file() else None))
+        elif labels is None:
+            pairs.append((rec, None))
+        else:
+            csv = Path(labels)
+            if not csv.is_file():
+                raise FormatError(csv, "no such labels file")
+            pairs.append((rec, csv))
+    classes = read_classes_txt(classes_file) if classes_file.is_file() else []
+    return pairs, classes
+
+
+def _open_sources(pairs: list[tuple[Path, Path | None]], classes: list[str]) -> list[_Source]:
+    """Read every recording's header and parse every labels CSV before encoding anything."""
+    from evgrasp.io import open_recording
+
+    sources = []
+    for rec_path, csv in pairs:
+        rec = open_recording(rec_path)
+        grasp_labels = None
+        if csv is not None:
+            grasp_labels = read_labels_csv(csv, rec.sensor_size)
+            unknown = [c for c in grasp_labels.classes() if classes and c not in classes]
+            if unknown:
+                raise FormatError(csv, f"class {unknown[0]!r} is not in classes.txt")
+        if sources and rec.sensor_size != sources[0].sensor_size:
+            w, h = rec.sensor_size
+            w0, h0 = sources[0].sensor_size
+            raise FormatError(rec_path, f"sensor {w} x {h} differs from {w0} x {h0} of "
+                                        f"{sources[0].path.name}; one frames file holds one size")
+        sources.append(_Source(rec_path, rec.sensor_size, grasp_labels))
+    return sources
+
+
+def encode_recording(path: str | os.PathLike, cfg: EncoderConfig,
+                     chunk_events: int = CHUNK_EVENTS,
+                     on_events: Callable[[int], None] | None = None
+                     ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Frames of one recording, in batches: ``(frames, t_start_us, t_end_us)``, memory bounded.
+
+    After the last batch the generator's return value is ``(n_events, n_late)``.
+    """
+    from evgrasp.io import open_recording
+
+    rec = open_recording(path)
+    enc = StreamEncoder(cfg, rec.sensor_size)
+    for chunk in rec.chunks(max_events=chunk_events):
+        yield from enc.iter_push(chunk)
+        if on_events is not None:
+            on_events(len(chunk))
+    yield from enc.iter_flush()
+    return enc.n_events, enc.n_late
+
+
+def _worker(path: str, cfg: EncoderConfig, chunk_events: int, tmp_dir: str,
+            index: int) -> tuple[str, int, int]:
+    """Encode one recording into an uncompressed temporary HDF5 file (runs in a subprocess)."""
+    try:
+        return _encode_to_part(path, cfg, chunk_events, os.path.join(tmp_dir, f"{index:06d}.h5"))
+    except EvgraspError as exc:
+        raise EvgraspError(str(exc)) from None  # FormatError's arguments do not survive pickling
+
+
+def _encode_to_part(path: str, cfg: EncoderConfig, chunk_events: int,
+                    out: str) -> tuple[str, int, int]:
+    with h5py.File(out, "w") as f:
+        gen = encode_recording(path, cfg, chunk_events)
+        n = 0
+        ds = t0 = None
+        while True:
+            try:
+                frames, ts, _ = next(gen)
+            except StopIteration as stop:
+                n_events, n_late = stop.value
+                break
+            if ds is None:
+                _, c, h, w = frames.shape
+                ds = f.create_dataset("frames", (0, c, h, w), np.uint8, maxshape=(None, c, h, w),
+                                      chunks=(1, c, h, w))
+                t0 = f.create_dataset("t_start_us", (0,), np.int64, maxshape=(None,))
+            k = len(frames)
+            ds.resize(n + k, axis=0)
+            ds[n:] = frames
+            t0.resize(n + k, axis=0)
+            t0[n:] = ts
+            n += k
+    return out, n_events, n_late
+
+
+def encode_file(input_path: str | os.PathLike, output_path: str | os.PathLike,
+                cfg: EncoderConfig | None = None,
+                labels: str | os.PathLike | None | Literal["auto"] = "auto",
+                label_tolerance_us: int = DEFAULT_TOLERANCE_US, force: bool = False,
+                jobs: int = 1, progress: bool = False,
+                chunk_events: int = CHUNK_EVENTS) -> EncodeSummary:
+    """Encode a recording, or every recording of a directory, into one frames file.
+
+    ``labels="auto"`` takes ``NAME.csv`` beside each recording when present; a path names the
+    CSV of a single recording; None attaches none. A ``classes.txt`` beside the recording (in
+    the directory) fixes the class order. ``jobs`` > 1 encodes the recordings of a directory
+    in parallel processes; the output is identical for any ``jobs``. The output appears only
+    when complete (temporary file renamed).
+    """
+    cfg = cfg or EncoderConfig()
+    if label_tolerance_us < 0:
+        raise EvgraspError(f"label tolerance must not be negative, not {label_tolerance_us} us")
+    if jobs < 1:
+        raise EvgraspError(f"--jobs must be at least 1, not {jobs}")
+    started = time.perf_counter()
+    input_path, output_path = Path(input_path), Path(output_path)
+    pairs, classes = _plan(input_path, labels)
+    sources = _open_sources(pairs, classes)
+    summary = EncodeSummary(output_path)
+    attrs = {**cfg.to_attrs(), "label_tolerance_us": int(label_tolerance_us)}
+    bar = _progress_bar(progress)
+    with atomic_output(output_path, force=force) as tmp:
+        with FramesWriter(tmp, cfg.channels, sources[0].sensor_size, classes=classes,
+                          attrs=attrs) as writer:
+            for index, batches in _encoded(sources, cfg, jobs, chunk_events, output_path, bar):
+                src = sources[index]
+                rec_index = writer.add_source(os.fspath(src.path))
+                summary.sources.append(os.fspath(src.path))
+                while True:
+                    try:
+                        frames, ts, te = next(batches)
+                    except StopIteration as stop:
+                        n_events, n_late = stop.value
+                        break
+                    names, grasps = _labels_for(src.labels, te, label_tolerance_us)
+                    writer.append(frames, ts, te, names, grasps, recording=rec_index)
+                    summary.n_frames += len(frames)
+                    summary.n_labelled += sum(n is not None for n in names)
+                summary.n_events += n_events
+                summary.n_late += n_late
+    bar.close()
+    summary.seconds = time.perf_counter() - started
+    return summary
+
+
+def _labels_for(grasp_labels: GraspLabels | None, t_end_us: np.ndarray, tolerance_us: int
+                ) -> tuple[list[str | None], list[np.ndarray]]:
+    if grasp_labels is None or len(grasp_labels) == 0:
+        empty = np.zeros((0, 4, 2), np.float32)
+        return [None] * len(t_end_us), [empty] * len(t_end_us)
+    found = [grasp_labels.for_window(int(te), tolerance_us) for te in t_end_us]
+    return [c for c, _ in found], [r for _, r in found]
+
+
+def _encoded(sources: list[_Source], cfg: EncoderConfig, jobs: int, chunk_events: int,
+             output_path: Path, bar) -> Iterator[tuple[int, Iterator]]:
+    """(source index, batches generator) in source order, encoded here or by worker processes."""
+    if jobs == 1 or len(sources) == 1:
+        for i, src in enumerate(sources):
+            yield i, encode_recording(src.path, cfg, chunk_events, on_events=bar.update)
+        return
+    tmp_dir = tempfile.mkdtemp(prefix=f".{output_path.name}.", dir=output_path.parent)
+    try:
+        with ProcessPoolExecutor(max_workers=jobs) as pool:
+            futures: list[Future] = [pool.submit(_worker, os.fspath(s.path), cfg, chunk_events,
+                                                 tmp_dir, i) for i, s in enumerate(sources)]
+            try:
+                for i, fut in enumerate(futures):
+                    part, n_events, n_late = fut.result()
+                    yield i, _read_back(part, cfg.window_us, n_events, n_late)
+                    bar.update(n_events)
+                    os.unlink(part)
+            finally:
+                for fut in futures:
+                    fut.cancel()
+    finally:
+        shutil.rmtree(tmp_dir, ignore_errors=True)
+
+
+def _read_back(part: str, window_us: int, n_events: int, n_late: int) -> Iterator:
+    with h5py.File(part, "r") as f:
+        if "frames" in f:
+            frames, t_start = f["frames"], f["t_start_us"][:]
+            for a in range(0, len(t_start), COPY_BLOCK):
+                ts = t_start[a:a + COPY_BLOCK]
+                yield frames[a:a + len(ts)], ts, ts + window_us
+    return n_events, n_late
+
+
+class _NoBar:
+    def update(self, n: int) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def _progress_bar(show: bool):
+    if not show:
+        return _NoBar()
+    from tqdm import tqdm
+
+    return tqdm(unit="ev", unit_scale=True, desc="encode", smoothing=0.1)

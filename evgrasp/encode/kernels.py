@@ -1,0 +1,215 @@
+"""Numba kernels: one pass over the events computes every requested encoding (REFERENCE s.2).
+
+The state lives in plain NumPy arrays owned by the caller (:class:`~evgrasp.encode.StreamEncoder`),
+so a stream can be fed in chunks of any size with byte-identical results. Per pixel ``p``
+(``p = y * width + x``):
+
+- ``t_last[p]`` int64: the largest timestamp of the pixel's events so far. It is both the
+  LIF neuron's last update time and, when a window is closed, the SAE's ``t_last`` (every
+  processed event is earlier than the end of the window being closed, so ``t_last >= start``
+  means the pixel's latest event lies in that window).
+- ``v[p]`` float64: the LIF membrane potential.
+- ``count[s, p]``, ``spikes[s, p]`` int32: events and LIF spikes of the window in slot ``s``
+  (window k lives in slot ``k % n_slots``, ``n_slots = ceil(window / stride)``);
+  ``touched[s, :n_touched[s]]`` lists the pixels with events in that window, so closing a
+  sparse window costs its events, not the sensor's size.
+- ``state``: int64 ``[t0, next window to close, watermark, late events]``,
+  the watermark being the largest timestamp processed.
+
+Semantics of out-of-order timestamps: windows close, in order, when an event at or after their
+end arrives (the watermark passes it). An event with a timestamp below the watermark is counted
+in every window covering its timestamp that is still open; windows already closed miss it. The
+LIF neuron sees it with ``dt`` clipped at 0, and ``t_last`` never decreases. Events before t0
+are ignored by every encoding.
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+#: ``t_last`` of a pixel without any event (far in the past, no int64 overflow in ``t - t_last``)
+T_NEVER = -(1 << 62)
+#: state vector layout
+S_T0, S_NEXT, S_WATERMARK, S_LATE = range(4)
+#: SAE lookup tables are used up to this window length (us); longer windows compute directly
+SAE_LUT_MAX = 1 << 20
+
+
+def tanh_lut() -> np.ndarray:
+    """``rint(255 * tanh(n / 2))`` for n = 0..255 (uint8); any n >= 255 maps to entry 255."""
+    n = np.arange(256, dtype=np.float64)
+    return np.clip(np.rint(255.0 * np.tanh(n / 2.0)), 0, 255).astype(np.uint8)
+
+
+def sae_lut(window_us: int) -> np.ndarray:
+    """``rint(255 * d / window)`` for d = 0..window-1 (uint8), or an empty table for long windows."""
+    if window_us > SAE_LUT_MAX:
+        return np.zeros(0, np.uint8)
+    d = np.arange(window_us, dtype=np.float64)
+    return np.clip(np.rint(255.0 * d / window_us), 0, 255).astype(np.uint8)
+
+
+@nb.njit(cache=True, nogil=True)
+def _close_window(slot, w_start, window, n_touched, touched, t_last, count, spikes, out_frame,
+                  ch_freq, ch_sae, ch_lif, lut_tanh, lut_sae):
+    """Write one window's channels into ``out_frame`` (C, P) and clear its slot.
+
+    Only the pixels listed in ``touched[slot, :n_touched]`` had events; with many of them a
+    sequential scan of the whole slot is faster than the scattered list.
+    """
+    out_frame[:, :] = 0
+    if n_touched == 0:
+        return
+    n_pix = t_last.shape[0]
+    c = count[slot]
+    sp = spikes[slot]
+    use_lut = lut_sae.shape[0] == window
+    if n_touched * 4 > n_pix:
+        n_visit = n_pix
+    else:
+        n_visit = n_touched
+    for j in range(n_visit):
+        if n_visit == n_pix:
+            p = j
+            if c[p] == 0:
+                continue
+        else:
+            p = touched[slot, j]
+        if ch_freq >= 0:
+            n = c[p]
+            out_frame[ch_freq, p] = lut_tanh[n if n < 255 else 255]
+        c[p] = 0
+        if ch_lif >= 0:
+            n = sp[p]
+            out_frame[ch_lif, p] = lut_tanh[n if n < 255 else 255]
+            sp[p] = 0
+        if ch_sae >= 0:
+            d = t_last[p] - w_start  # in [0, window): the pixel's latest event is in the window
+            if use_lut:
+                out_frame[ch_sae, p] = lut_sae[d]
+            else:
+                out_frame[ch_sae, p] = np.uint8(min(max(np.rint(255.0 * d / window), 0.0), 255.0))
+
+
+@nb.njit(cache=True, nogil=True)
+def encode_chunk(t, x, y, start, stop_t, state, t_last, v, count, spikes, touched, n_touched,
+                 out, out_t_start, width, height, window, stride,
+                 ch_freq, ch_sae, ch_lif, leak_per_us, weight, threshold, radius,
+                 lut_tanh, lut_sae):
+    """Process events ``start..`` and close windows; returns ``(next event, frames written)``.
+
+    ``out`` (N, C, P) uint8 and ``out_t_start`` (N,) int64 receive the closed windows. The
+    call returns early, before event ``i``, when ``out`` is full: call again from ``i``. With
+    no events left, windows starting before ``stop_t`` are closed too (end of stream). Pixel
+    coordinates must lie inside the sensor (the caller checks them).
+    """
+    n_slots = count.shape[0]
+    cap = out.shape[0]
+    do_lif = ch_lif >= 0
+    t0 = state[S_T0]
+    k_next = state[S_NEXT]
+    wm = state[S_WATERMARK]
+    late = state[S_LATE]
+    slot0 = k_next % n_slots
+    ws0 = t0 + k_next * stride
+    n_out = 0
+    n_ev = t.shape[0]
+    count0 = count[0]
+    spikes0 = spikes[0]
+    touched0 = touched[0]
+    nt0 = n_touched[0]
+    w_end = ws0 + window
+    for i in range(start, n_ev):
+        ti = t[i]
+        if ti >= w_end:  # rare: close the windows that end at or before ti
+            if n_slots == 1:
+                n_touched[0] = nt0
+            while w_end <= ti:
+                if n_out == cap:
+                    state[S_NEXT] = k_next
+                    state[S_WATERMARK] = wm
+                    state[S_LATE] = late
+                    return i, n_out
+                _close_window(slot0, ws0, window, n_touched[slot0], touched, t_last, count,
+                              spikes, out[n_out], ch_freq, ch_sae, ch_lif, lut_tanh, lut_sae)
+                n_touched[slot0] = 0
+                out_t_start[n_out] = ws0
+                n_out += 1
+                k_next += 1
+                ws0 += stride
+                w_end += stride
+                slot0 += 1
+                if slot0 == n_slots:
+                    slot0 = 0
+            nt0 = n_touched[0]
+        if ti < t0:
+            continue
+        late += ti < wm
+        wm = max(wm, ti)
+        p = np.int64(y[i]) * width + np.int64(x[i])
+        tl = t_last[p]
+        spike = False
+        if do_lif:
+            vp = v[p]
+            if ti > tl:
+                vp -= leak_per_us * (ti - tl)
+                vp = vp if vp > 0.0 else 0.0
+            vp += weight
+            if vp > threshold:
+                spike = True
+                xi = np.int64(x[i])
+                yi = np.int64(y[i])
+                x_lo = max(xi - radius, 0)
+                x_hi = min(xi + radius + 1, width)
+                for yy in range(max(yi - radius, 0), min(yi + radius + 1, height)):
+                    row = yy * width
+                    for xx in range(x_lo, x_hi):
+                        v[row + xx] = 0.0
+            else:
+                v[p] = vp
+        t_last[p] = max(tl, ti)
+        if n_slots == 1:
+            # one open window, and ti < ws0 + window once the windows before ti are closed
+            if ti >= ws0:
+                c = count0[p]
+                touched0[nt0] = p  # kept only if this is the pixel's first event (branchless)
+                nt0 += c == 0
+                count0[p] = c + 1
+                if spike:
+                    spikes0[p] += 1
+        else:
+            ws = ws0
+            s = slot0
+            for _ in range(n_slots):
+                if ws > ti:
+                    break
+                if ti < ws + window:
+                    c = count[s, p]
+                    nt = n_touched[s]
+                    touched[s, nt] = p
+                    n_touched[s] = nt + (c == 0)
+                    count[s, p] = c + 1
+                    if spike:
+                        spikes[s, p] += 1
+                ws += stride
+                s += 1
+                if s == n_slots:
+                    s = 0
+    if n_slots == 1:
+        n_touched[0] = nt0
+    while ws0 < stop_t and n_out < cap:
+        _close_window(slot0, ws0, window, n_touched[slot0], touched, t_last, count, spikes,
+                      out[n_out], ch_freq, ch_sae, ch_lif, lut_tanh, lut_sae)
+        n_touched[slot0] = 0
+        out_t_start[n_out] = ws0
+        n_out += 1
+        k_next += 1
+        ws0 += stride
+        slot0 += 1
+        if slot0 == n_slots:
+            slot0 = 0
+    state[S_NEXT] = k_next
+    state[S_WATERMARK] = wm
+    state[S_LATE] = late
+    return n_ev, n_out
