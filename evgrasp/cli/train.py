@@ -1,0 +1,207 @@
+"""``evgrasp fit|validate|test``: LightningCLI over GraspModule and GraspDataModule.
+
+``run_lightning(argv)`` picks the CLI class of the ``--stage`` (default ``source``: train on one
+dataset; a later stage, e.g. ``transfer``, registers its own subclass in :data:`STAGES`), runs
+it, and turns every parse error or bad input into one :class:`EvgraspError` line (exit 2).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import sys
+import warnings
+from argparse import ArgumentError
+from pathlib import Path
+from typing import Any
+
+from evgrasp.errors import EvgraspError, FormatError
+from evgrasp.utils import atomic_output, stderr_is_terminal
+
+SUBCOMMANDS = ("fit", "validate", "test")
+#: hyperparameters that define the network: taken from the checkpoint when --ckpt_path is given
+CKPT_MODEL_KEYS = ("model", "input_size", "lambda_cls", "lambda_box", "lr", "channels_last",
+                   "jaccard_thresholds")
+#: values the data module knows from the frames file and hands to the module
+DATA_TO_MODEL = ("num_classes", "class_names", "in_channels", "sensor_size", "encoder")
+
+
+def read_checkpoint_hparams(path: str | Path) -> dict[str, Any]:
+    """The hyperparameters stored in a GraspModule checkpoint (FormatError if it is not one)."""
+    import torch
+
+    path = Path(path)
+    if not path.is_file():
+        raise EvgraspError(f"{path}: no such checkpoint")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types for a file that is not a checkpoint
+        raise FormatError(path, f"not a readable checkpoint ({type(exc).__name__})") from None
+    hp = ckpt.get("hyper_parameters") if isinstance(ckpt, dict) else None
+    if not isinstance(hp, dict) or "class_names" not in hp or "model" not in hp:
+        raise FormatError(path, "not an evgrasp GraspModule checkpoint (no hyperparameters)")
+    return hp
+
+
+def one_line(text: str) -> str:
+    """Collapse a (possibly multi-line) parser message into a single line."""
+    return " ".join(str(text).split())
+
+
+def _build_cli_class():
+    # pytorch_lightning is imported here so that `evgrasp --help` stays fast
+    from pytorch_lightning.callbacks import ModelCheckpoint
+    from pytorch_lightning.cli import LightningArgumentParser, LightningCLI
+
+    from evgrasp.data import GraspDataModule, check_classes
+    from evgrasp.data.dataset import merged_classes, open_metas
+    from evgrasp.training import GraspModule
+
+    class EvgraspCLI(LightningCLI):
+        """The ``source`` stage: train/validate/test one model on frames files."""
+
+        stage = "source"
+
+        def __init__(self, args: list[str], quiet: bool = False):
+            self.quiet = quiet
+            no_exit = {"exit_on_error": False}
+            super().__init__(
+                GraspModule, GraspDataModule, args=args, seed_everything_default=0,
+                parser_kwargs={**no_exit, **{s: dict(no_exit) for s in SUBCOMMANDS}},
+                save_config_kwargs={"overwrite": True},
+                trainer_defaults={"enable_progress_bar": stderr_is_terminal() and not quiet,
+                                  "enable_model_summary": not quiet, "log_every_n_steps": 10})
+
+        def add_arguments_to_parser(self, parser: LightningArgumentParser) -> None:
+            parser.add_lightning_class_args(ModelCheckpoint, "checkpoint")
+            parser.set_defaults({"checkpoint.monitor": "val/loss", "checkpoint.mode": "min",
+                                 "checkpoint.save_last": True, "checkpoint.filename": "best",
+                                 "checkpoint.auto_insert_metric_name": False})
+            parser.add_argument("--metrics_json", type=str | None, default=None,
+                                help="test: where to write the test metrics (default: beside the "
+                                     "checkpoint, <ckpt>.metrics.json, or <log_dir>/metrics.json)")
+            parser.link_arguments("model.input_size", "data.input_size")
+            for key in DATA_TO_MODEL:
+                parser.link_arguments(f"data.{key}", f"model.{key}", apply_on="instantiate")
+
+        def _parse_ckpt_path(self) -> None:
+            """With --ckpt_path the network is the checkpoint's: its model options replace the
+            config's, and the frames' classes must be the checkpoint's (checked before any work)."""
+            from evgrasp.models import MODELS
+
+            sub = self.config.get("subcommand")
+            cfg = self.config[sub]
+            if cfg.model.model not in MODELS:
+                raise EvgraspError(f"unknown model {cfg.model.model!r} (choose from {', '.join(MODELS)})")
+            frames = cfg.data.frames
+            metas = open_metas([frames] if isinstance(frames, str) else list(frames or []))
+            ckpt = cfg.get("ckpt_path")
+            if not ckpt:
+                return
+            if ckpt in ("last", "best", "hpc", "registry"):
+                raise EvgraspError(f"--ckpt_path {ckpt}: give the checkpoint file's path")
+            hp = read_checkpoint_hparams(ckpt)
+            for key in CKPT_MODEL_KEYS:
+                if key in hp:
+                    cfg.model[key] = hp[key]
+            cfg.data.input_size = list(hp["input_size"])
+            check_classes(merged_classes(metas), hp["class_names"], f"{metas[0].path} vs {ckpt}")
+            if metas[0].frame_shape[0] != int(hp.get("in_channels", 3)):
+                raise EvgraspError(f"{metas[0].path}: {metas[0].frame_shape[0]} channels, the model "
+                                   f"in {ckpt} takes {hp.get('in_channels')}")
+
+        def _instantiate_trainer(self, config: dict[str, Any], callbacks: list) -> Any:
+            if self.subcommand != "fit":  # checkpointing is for training only
+                callbacks = [c for c in callbacks if not isinstance(c, ModelCheckpoint)]
+            return super()._instantiate_trainer(config, callbacks)
+
+        def after_instantiate_classes(self) -> None:
+            # CSV and TensorBoard loggers each pick the next free version_N; the first one
+            # creates its folder on the way, so without this TensorBoard would land one higher
+            loggers = self.trainer.loggers
+            if len(loggers) > 1:
+                version = loggers[0].version
+                for lg in loggers[1:]:
+                    if getattr(lg, "_version", 0) is None:
+                        lg._version = version
+
+        def after_test(self) -> None:
+            if not self.trainer.is_global_zero:
+                return
+            metrics = {k: float(v) for k, v in sorted(self.trainer.callback_metrics.items())
+                       if k.startswith("test/")}
+            sub = self.config[self.subcommand]
+            if sub.get("metrics_json"):
+                target = Path(sub.metrics_json)
+            elif sub.get("ckpt_path"):
+                target = Path(sub.ckpt_path).with_suffix(".metrics.json")
+            else:
+                target = Path(self.trainer.log_dir or ".") / "metrics.json"
+            payload = {**{k: (None if math.isnan(v) else v) for k, v in metrics.items()},
+                       "checkpoint": sub.get("ckpt_path"), "frames": self.datamodule.frames,
+                       "n_test_frames": len(self.datamodule.splits["test"])}
+            with atomic_output(target, force=True) as tmp:
+                tmp.write_text(json.dumps(payload, indent=2) + "\n")
+            if not self.quiet:
+                print(f"evgrasp: test metrics written to {target}", file=sys.stderr)
+
+    return EvgraspCLI
+
+
+def _build_transfer_cli_class():
+    from evgrasp.training.transfer import build_transfer_cli
+
+    return build_transfer_cli(_build_cli_class())
+
+
+#: stage name -> factory of its LightningCLI class
+STAGES: dict[str, Any] = {"source": _build_cli_class, "transfer": _build_transfer_cli_class}
+
+
+def _pop_flag(argv: list[str], name: str, takes_value: bool) -> tuple[list[str], str | bool | None]:
+    """Remove ``--name VALUE`` / ``--name=VALUE`` (or a bare ``--name``) from argv."""
+    out, value = [], None
+    it = iter(argv)
+    for arg in it:
+        if arg == name:
+            value = next(it, None) if takes_value else True
+            if takes_value and value is None:
+                raise EvgraspError(f"{name} needs a value")
+        elif takes_value and arg.startswith(name + "="):
+            value = arg.split("=", 1)[1]
+        else:
+            out.append(arg)
+    return out, value
+
+
+def run_lightning(argv: list[str]) -> int:
+    """Run ``evgrasp fit|validate|test ARGS`` (argv starts with the subcommand); exit status."""
+    argv = list(argv)
+    if not argv or argv[0] not in SUBCOMMANDS:
+        raise EvgraspError(f"expected one of {', '.join(SUBCOMMANDS)}")
+    rest, stage = _pop_flag(argv[1:], "--stage", takes_value=True)
+    rest, quiet = _pop_flag(rest, "--quiet", takes_value=False)
+    stage = stage or "source"
+    if stage not in STAGES:
+        raise EvgraspError(f"unknown --stage {stage!r} (choose from {', '.join(STAGES)})")
+    if quiet:
+        logging.getLogger("pytorch_lightning").setLevel(logging.WARNING)
+        logging.getLogger("lightning.pytorch").setLevel(logging.WARNING)
+    cli_class = STAGES[stage]()
+    # DDP re-launches the command line in sys.argv for every further process: it must be this one
+    saved_argv = sys.argv
+    sys.argv = [saved_argv[0] if saved_argv else "evgrasp", *argv]
+    try:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="LightningCLI's args parameter")
+            cli_class([argv[0], *rest], quiet=bool(quiet))
+    except ArgumentError as exc:
+        raise EvgraspError(one_line(str(exc))) from None
+    except SystemExit as exc:
+        if exc.code not in (0, None):
+            raise EvgraspError(f"{argv[0]}: invalid arguments (see `evgrasp {argv[0]} --help`)") from None
+        return 0
+    finally:
+        sys.argv = saved_argv
+    return 0

@@ -1,0 +1,209 @@
+"""A PyTorch Dataset over the labelled frames of one or more frames files (REFERENCE section 4).
+
+Labels (class ids, every grasp rectangle's axis-aligned box) are read once, up front; the frames
+are read lazily, from an HDF5 handle that each process (DataLoader worker, DDP rank) opens for
+itself on first use, so no handle is ever shared across a fork.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import h5py
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from evgrasp.errors import EvgraspError, FormatError
+from evgrasp.framesfile import FramesMeta, read_meta
+from evgrasp.labels import rect_to_bbox
+
+#: file attributes that describe the dataset, not the encoder
+_DATASET_ATTRS = {"classes", "sources", "evgrasp_version", "width", "height"}
+
+
+def _plain(value: Any) -> Any:
+    """An HDF5 attribute as a plain JSON-able value (for the module's hyperparameters)."""
+    if isinstance(value, bytes):
+        return value.decode()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return [_plain(v) for v in value.tolist()]
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    return value
+
+
+def encoder_attrs(meta: FramesMeta) -> dict[str, Any]:
+    """The encoder settings of a frames file: every attribute except the dataset-level ones."""
+    return {k: _plain(v) for k, v in sorted(meta.attrs.items()) if k not in _DATASET_ATTRS}
+
+
+@dataclass
+class FrameLabels:
+    """The labelled frames of a set of files: where each is and what it shows.
+
+    ``file`` and ``frame`` (n,) locate each frame; ``class_id`` (n,) in the merged class list;
+    ``boxes`` (n, K, 4) float32 boxes normalised to [0, 1] by the sensor size, NaN-padded;
+    ``group`` (n,) the recording (file, recording index) each frame came from.
+    """
+
+    file: np.ndarray
+    frame: np.ndarray
+    class_id: np.ndarray
+    boxes: np.ndarray
+    group: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.frame)
+
+    def subset(self, idx: np.ndarray) -> FrameLabels:
+        return FrameLabels(self.file[idx], self.frame[idx], self.class_id[idx], self.boxes[idx],
+                           self.group[idx])
+
+
+def load_labels(metas: Sequence[FramesMeta], classes: Sequence[str]) -> FrameLabels:
+    """Read the labels of every file, keep the labelled frames, map class ids into ``classes``.
+
+    A frame's boxes are the axis-aligned boxes of all its grasp rectangles
+    (``labels/grasps[offsets[i]:offsets[i+1]]``); a labelled frame without rectangles falls back to
+    ``labels/bbox`` and keeps no box at all if that is NaN too.
+    """
+    index = {c: i for i, c in enumerate(classes)}
+    parts, per_frame_boxes = [], []
+    n_groups = 0
+    for fi, meta in enumerate(metas):
+        remap = np.array([index[c] for c in meta.classes] or [0], np.int64)
+        w, h = meta.sensor_size
+        scale = np.array([w, h, w, h], np.float32)
+        with h5py.File(meta.path, "r") as f:
+            ids = f["labels/class_id"][:].astype(np.int64)
+            offsets = f["labels/grasp_offsets"][:]
+            grasps = f["labels/grasps"][:]
+            bbox = f["labels/bbox"][:]
+            rec = f["recording"][:].astype(np.int64) if "recording" in f else np.zeros(len(ids), np.int64)
+        if len(offsets) and (offsets[-1] > len(grasps) or np.any(np.diff(offsets) < 0)):
+            raise FormatError(meta.path, "labels/grasp_offsets does not index labels/grasps")
+        keep = np.flatnonzero(ids >= 0)
+        for i in keep:
+            rects = grasps[offsets[i]:offsets[i + 1]]
+            boxes = rect_to_bbox(rects) if len(rects) else bbox[i:i + 1]
+            boxes = boxes[~np.isnan(boxes).any(axis=1)] / scale
+            per_frame_boxes.append(boxes.astype(np.float32))
+        parts.append((np.full(len(keep), fi), keep, remap[ids[keep]], rec[keep] + n_groups))
+        n_groups += int(rec.max(initial=0)) + 1
+    if not per_frame_boxes:
+        names = ", ".join(str(m.path) for m in metas)
+        raise EvgraspError(f"{names}: no labelled frames (train on a file with labels)")
+    k = max(1, max(len(b) for b in per_frame_boxes))
+    boxes = np.full((len(per_frame_boxes), k, 4), np.nan, np.float32)
+    for i, b in enumerate(per_frame_boxes):
+        boxes[i, :len(b)] = b
+    cat = [np.concatenate(a) for a in zip(*parts, strict=True)]
+    return FrameLabels(cat[0].astype(np.int64), cat[1].astype(np.int64), cat[2].astype(np.int64),
+                       boxes, cat[3].astype(np.int64))
+
+
+class FramesDataset(Dataset):
+    """Labelled frames resized to ``input_size`` (H, W), as float tensors in [0, 1].
+
+    Item: ``{"image": (C, H, W) float32, "class_id": int64, "boxes": (K, 4) float32 normalised,
+    NaN-padded, "n_boxes": int64}``; a fixed K for the whole dataset lets the default collate
+    batch them. With ``augment`` a random horizontal flip (probability ``flip_p``) and a shift of
+    up to ``max_shift`` of the size (zero fill) are applied to image and boxes alike.
+    """
+
+    def __init__(self, paths: Sequence[str | os.PathLike], labels: FrameLabels,
+                 input_size: Sequence[int], augment: bool = False, flip_p: float = 0.5,
+                 max_shift: float = 0.1, seed: int = 0):
+        self.paths = [str(Path(p)) for p in paths]
+        self.labels = labels
+        self.input_size = (int(input_size[0]), int(input_size[1]))
+        self.augment = augment
+        self.flip_p = float(flip_p)
+        self.max_shift = float(max_shift)
+        self.seed = int(seed)
+        self._handles: dict[int, h5py.File] = {}
+        self._pid: int | None = None
+
+    def __len__(self) -> int:
+        return len(self.labels)
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_handles"], state["_pid"] = {}, None  # never send an open handle to another process
+        return state
+
+    def _frames(self, file_index: int) -> h5py.Dataset:
+        if self._pid != os.getpid():
+            self._handles, self._pid = {}, os.getpid()
+        f = self._handles.get(file_index)
+        if f is None:
+            f = self._handles[file_index] = h5py.File(self.paths[file_index], "r")
+        return f["frames"]
+
+    def read_frame(self, i: int) -> np.ndarray:
+        """Frame i resized to the input size: uint8 (H, W, C)."""
+        frame = self._frames(int(self.labels.file[i]))[int(self.labels.frame[i])]
+        img = np.ascontiguousarray(frame.transpose(1, 2, 0))
+        h, w = self.input_size
+        if img.shape[:2] != (h, w):
+            shrink = img.shape[0] > h or img.shape[1] > w
+            img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+            if img.ndim == 2:
+                img = img[:, :, None]
+        return img
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        img = self.read_frame(i)
+        boxes = self.labels.boxes[i].copy()
+        if self.augment:
+            img, boxes = self._augment(img, boxes)
+        image = torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1))).float().div_(255.0)
+        return {"image": image, "class_id": torch.tensor(self.labels.class_id[i]),
+                "boxes": torch.from_numpy(boxes),
+                "n_boxes": torch.tensor(int((~np.isnan(boxes).any(axis=1)).sum()))}
+
+    def _augment(self, img: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        rng = np.random.default_rng()
+        h, w = img.shape[:2]
+        if rng.random() < self.flip_p:
+            img = img[:, ::-1]
+            boxes = np.stack([1 - boxes[:, 2], boxes[:, 1], 1 - boxes[:, 0], boxes[:, 3]], axis=1)
+        dx = int(rng.integers(-int(self.max_shift * w), int(self.max_shift * w) + 1))
+        dy = int(rng.integers(-int(self.max_shift * h), int(self.max_shift * h) + 1))
+        if dx or dy:
+            shifted = np.zeros_like(img)
+            ys, yd = (slice(0, h - dy), slice(dy, h)) if dy >= 0 else (slice(-dy, h), slice(0, h + dy))
+            xs, xd = (slice(0, w - dx), slice(dx, w)) if dx >= 0 else (slice(-dx, w), slice(0, w + dx))
+            shifted[yd, xd] = img[ys, xs]
+            img = shifted
+            boxes = boxes + np.array([dx / w, dy / h, dx / w, dy / h], np.float32)
+            boxes = np.clip(boxes, 0.0, 1.0)  # NaN padding stays NaN
+        return img, boxes.astype(np.float32)
+
+
+def open_metas(paths: Sequence[str | os.PathLike]) -> list[FramesMeta]:
+    """Check every frames file (FormatError for a broken one) and that their channels agree."""
+    if not paths:
+        raise EvgraspError("no frames file given (--data.frames PATH)")
+    metas = [read_meta(p) for p in paths]
+    for m in metas[1:]:
+        if m.channels != metas[0].channels:
+            raise FormatError(m.path, f"channels {m.channels} differ from {metas[0].path}'s "
+                                      f"{metas[0].channels}")
+    for m in metas:
+        if m.n_labelled == 0:
+            raise FormatError(m.path, "no labelled frames (labels/class_id is -1 everywhere)")
+    return metas
+
+
+def merged_classes(metas: Sequence[FramesMeta]) -> list[str]:
+    """The class list of several files: the first file's order, then new names as they appear."""
+    return list(dict.fromkeys(c for m in metas for c in m.classes))

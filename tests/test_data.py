@@ -1,0 +1,141 @@
+"""The frames Dataset and the LightningDataModule on small frames files written by FramesWriter."""
+
+from __future__ import annotations
+
+import pickle
+
+import numpy as np
+import pytest
+import torch
+
+from evgrasp.data import GraspDataModule, split_indices
+from evgrasp.data.toy import CHANNELS, write_toy_frames
+from evgrasp.errors import EvgraspError, FormatError
+from evgrasp.framesfile import FramesWriter
+
+
+@pytest.fixture
+def toy(tmp_path):
+    path = tmp_path / "toy.h5"
+    write_toy_frames(path, n_frames=30, multi_grasp=True, n_recordings=5, seed=1)
+    return path
+
+
+def test_items_are_resized_and_boxes_normalised(tmp_path):
+    path = tmp_path / "one.h5"
+    frame = np.zeros((3, 40, 80), np.uint8)
+    frame[:, 10:30, 20:60] = 255
+    rects = np.array([[[20, 10], [60, 10], [60, 30], [20, 30]],
+                      [[30, 0], [40, 0], [40, 40], [30, 40]]], np.float32)
+    with FramesWriter(path, CHANNELS, (80, 40), classes=["cup", "pen"], attrs={"window_us": 20_000}) as fw:
+        fw.append(np.stack([frame, frame]), np.array([0, 1]), np.array([1, 2]), ["pen", None],
+                  [rects, np.zeros((0, 4, 2))])
+    dm = GraspDataModule([str(path)], input_size=(20, 40), split="all", num_workers=0)
+    assert dm.class_names == ["cup", "pen"] and dm.num_classes == 2 and dm.in_channels == 3
+    assert dm.sensor_size == [80, 40] and dm.encoder["window_us"] == 20_000
+    ds = dm.dataset("train")
+    assert len(ds) == 1  # the unlabelled frame is skipped
+    item = ds[0]
+    assert item["image"].shape == (3, 20, 40) and item["image"].dtype == torch.float32
+    assert 0.0 <= item["image"].min() and item["image"].max() == 1.0
+    assert item["class_id"].item() == 1 and item["n_boxes"].item() == 2
+    assert torch.allclose(item["boxes"], torch.tensor([[0.25, 0.25, 0.75, 0.75], [0.375, 0.0, 0.5, 1.0]]))
+    # the object's box, scaled with the image: bright where the box says
+    img = item["image"][0]
+    assert img[5:15, 10:30].min() == 1.0 and img[:4].max() == 0.0
+
+
+def test_multi_box_padding_batches(toy):
+    dm = GraspDataModule([str(toy)], input_size=(24, 32), batch_size=4, num_workers=0)
+    batch = next(iter(dm.train_dataloader()))
+    assert batch["image"].shape == (4, 3, 24, 32)
+    assert batch["boxes"].shape == (4, 2, 4) and (batch["n_boxes"] == 2).all()
+    assert float(batch["boxes"].min()) >= 0.0 and float(batch["boxes"].max()) <= 1.0
+
+
+def test_image_split_is_seeded_and_disjoint(toy):
+    a = GraspDataModule([str(toy)], seed=3, num_workers=0).splits
+    b = GraspDataModule([str(toy)], seed=3, num_workers=0).splits
+    c = GraspDataModule([str(toy)], seed=4, num_workers=0).splits
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+    assert not np.array_equal(a["test"], c["test"])
+    every = np.concatenate([a["train"], a["val"], a["test"]])
+    assert sorted(every.tolist()) == list(range(30))
+    assert len(a["test"]) == len(a["val"]) == round(0.15 * 30)
+
+
+@pytest.mark.parametrize("split", ["recording", "object"])
+def test_group_splits_keep_groups_whole(toy, split):
+    dm = GraspDataModule([str(toy)], split=split, val_fraction=0.2, test_fraction=0.2, num_workers=0)
+    key = dm.labels.group if split == "recording" else dm.labels.class_id
+    sets = {k: set(key[v].tolist()) for k, v in dm.splits.items()}
+    assert sets["train"] and sets["val"] and sets["test"]
+    assert not (sets["train"] & sets["val"]) and not (sets["train"] & sets["test"])
+    assert not (sets["val"] & sets["test"])
+
+
+def test_split_errors():
+    from evgrasp.data.dataset import FrameLabels
+
+    labels = FrameLabels(*(np.zeros(3, np.int64),) * 3, np.zeros((3, 1, 4), np.float32), np.zeros(3, np.int64))
+    with pytest.raises(EvgraspError, match="too few"):
+        split_indices(labels, "recording", 0.2, 0.2, 0)
+    with pytest.raises(EvgraspError, match="fraction"):
+        split_indices(labels, "image", 0.6, 0.6, 0)
+
+
+def test_augmentation_keeps_box_on_the_object(tmp_path):
+    path = tmp_path / "aug.h5"
+    write_toy_frames(path, n_frames=6, sensor_size=(64, 48), seed=2)
+    dm = GraspDataModule([str(path)], input_size=(48, 64), split="all", augment=True, flip_p=0.5,
+                         max_shift=0.1, num_workers=0)
+    ds = dm.dataset("train")
+    assert ds.augment and not dm.dataset("val").augment
+    for _ in range(10):
+        for i in range(len(ds)):
+            item = ds[i]
+            x0, y0, x1, y1 = (item["boxes"][0] * torch.tensor([64, 48, 64, 48])).round().int().tolist()
+            lit = item["image"][1] > 0  # channel 1 is 200 on the whole object
+            ys, xs = torch.nonzero(lit, as_tuple=True)
+            assert (xs.min().item(), ys.min().item(), xs.max().item() + 1, ys.max().item() + 1) == (x0, y0, x1, y1)
+
+
+def test_hdf5_is_opened_lazily_per_process(toy):
+    dm = GraspDataModule([str(toy)], input_size=(16, 16), num_workers=0)
+    ds = dm.dataset("train")
+    assert ds._handles == {}
+    ds[0]
+    assert len(ds._handles) == 1
+    clone = pickle.loads(pickle.dumps(ds))  # what a spawned worker receives
+    assert clone._handles == {} and torch.equal(clone[0]["image"], ds[0]["image"])
+    loader = GraspDataModule([str(toy)], input_size=(16, 16), num_workers=2, batch_size=8).train_dataloader()
+    assert sum(b["image"].shape[0] for b in loader) == len(ds)
+
+
+def test_several_files_merge_classes(tmp_path):
+    a, b = tmp_path / "a.h5", tmp_path / "b.h5"
+    write_toy_frames(a, n_frames=6, classes=("cup", "pen"))
+    write_toy_frames(b, n_frames=6, classes=("box", "cup"))
+    dm = GraspDataModule([str(a), str(b)], split="all", input_size=(16, 16), num_workers=0)
+    assert dm.class_names == ["cup", "pen", "box"]
+    names = [dm.class_names[c] for c in dm.labels.class_id]
+    assert names == ["cup", "pen"] * 3 + ["box", "cup"] * 3
+
+
+def test_bad_files(tmp_path):
+    unl = tmp_path / "unl.h5"
+    write_toy_frames(unl, n_frames=0, n_unlabelled=3)
+    with pytest.raises(FormatError, match="no labelled frames"):
+        GraspDataModule([str(unl)])
+    with pytest.raises(FormatError, match="no such frames file"):
+        GraspDataModule([str(tmp_path / "nope.h5")])
+    with pytest.raises(EvgraspError, match="no frames file"):
+        GraspDataModule([])
+    other = tmp_path / "two.h5"
+    with FramesWriter(other, ["frequency", "sae"], (8, 8), classes=["a"]) as fw:
+        fw.append(np.zeros((1, 2, 8, 8)), np.array([0]), np.array([1]), ["a"],
+                  [np.array([[[0, 0], [4, 0], [4, 4], [0, 4]]], np.float32)])
+    good = tmp_path / "good.h5"
+    write_toy_frames(good, n_frames=3)
+    with pytest.raises(FormatError, match="channels"):
+        GraspDataModule([str(good), str(other)])

@@ -1,0 +1,126 @@
+"""`evgrasp fit|validate|test` through the real console script on tiny synthetic frames files."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from conftest import ROOT, assert_clean_error, run_cli
+
+from evgrasp.data import GraspDataModule
+from evgrasp.data.toy import write_toy_frames
+from evgrasp.training import GraspModule
+
+CONFIG = ROOT / "configs" / "egrasp.yaml"
+FAST = ["--model.input_size", "[32, 32]", "--data.batch_size", "8", "--data.num_workers", "0",
+        "--trainer.max_epochs", "2", "--trainer.limit_train_batches", "3", "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """One short `evgrasp fit` run shared by the tests of this module."""
+    work = tmp_path_factory.mktemp("train")
+    frames = work / "toy.h5"
+    write_toy_frames(frames, n_frames=40, classes=("cup", "pen", "box"), multi_grasp=True)
+    proc = run_cli("fit", "--config", CONFIG, "--data.frames", frames, *FAST, cwd=work)
+    assert proc.returncode == 0, proc.stderr
+    return work, frames
+
+
+def test_fit_writes_checkpoints_and_logs(trained):
+    work, _ = trained
+    run = work / "runs" / "egrasp" / "version_0"
+    assert (run / "checkpoints" / "best.ckpt").is_file()
+    assert (run / "checkpoints" / "last.ckpt").is_file()
+    assert (run / "config.yaml").is_file()
+    header = (run / "metrics.csv").read_text().splitlines()[0].split(",")
+    for key in ("val/loss", "val/acc", "val/miou", "val/jacc@0.25", "train/loss_epoch", "train/f1"):
+        assert key in header, header
+    assert list(run.glob("events.out.tfevents.*"))  # TensorBoard in the same version folder
+
+
+def test_checkpoint_loads_alone_and_predicts(trained):
+    work, frames = trained
+    module = GraspModule.load_from_checkpoint(work / "runs/egrasp/version_0/checkpoints/best.ckpt",
+                                              map_location="cpu").eval()
+    hp = module.hparams
+    assert hp.model == "csa_aincepnet" and hp.num_classes == 3
+    assert hp.class_names == ["cup", "pen", "box"] and hp.input_size == [32, 32]
+    assert hp.in_channels == 3 and hp.sensor_size == [64, 48] and hp.encoder["window_us"] == 20_000
+    assert (hp.lambda_cls, hp.lambda_box, hp.lr) == (2.0, 0.5, 1e-3)
+    batch = next(iter(GraspDataModule([str(frames)], input_size=(32, 32), num_workers=0).test_dataloader()))
+    with torch.no_grad():
+        logits, box = module(batch["image"])
+        out = module.predict_step(batch, 0)
+    assert logits.shape == (len(batch["image"]), 3) and box.shape == (len(batch["image"]), 4)
+    assert out["box"].min() >= 0 and out["box"].max() <= 1 and out["class_id"].max() < 3
+
+
+def test_test_writes_json_and_validate_runs(trained):
+    work, frames = trained
+    ckpt = work / "runs/egrasp/version_0/checkpoints/best.ckpt"
+    out = work / "metrics" / "test.json"
+    proc = run_cli("test", "--config", CONFIG, "--data.frames", frames, "--ckpt_path", ckpt,
+                   "--data.num_workers", "0", "--metrics_json", out, "--quiet", cwd=work)
+    assert proc.returncode == 0, proc.stderr
+    metrics = json.loads(out.read_text())
+    keys = ["test/acc", "test/precision", "test/recall", "test/f1", "test/miou", "test/le",
+            "test/jacc@0.25", "test/jacc@0.30", "test/jacc@0.35", "test/jacc@0.40", "test/loss"]
+    for key in keys:
+        assert 0.0 <= metrics[key] <= (10.0 if key == "test/loss" else 1.0), (key, metrics)
+    assert abs(metrics["test/le"] - (1 - metrics["test/miou"])) < 1e-6
+    assert metrics["n_test_frames"] == 6
+    # without --metrics_json the file goes next to the checkpoint
+    proc = run_cli("test", "--config", CONFIG, "--data.frames", frames, "--ckpt_path", ckpt,
+                   "--data.num_workers", "0", "--quiet", cwd=work)
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(ckpt.with_suffix(".metrics.json").read_text())["test/acc"] == metrics["test/acc"]
+    proc = run_cli("validate", "--config", CONFIG, "--data.frames", frames, "--ckpt_path", ckpt,
+                   "--data.num_workers", "0", cwd=work)
+    assert proc.returncode == 0, proc.stderr
+    assert "val/miou" in proc.stdout
+
+
+def test_bad_input_is_one_line(trained, tmp_path):
+    work, frames = trained
+    ckpt = work / "runs/egrasp/version_0/checkpoints/best.ckpt"
+    base = ["--config", CONFIG, "--data.frames", frames, "--quiet"]
+    assert_clean_error(run_cli("fit", *base, "--model.lamda_cls", "1"), "model.lamda_cls")
+    assert_clean_error(run_cli("test", *base, "--ckpt_path", tmp_path / "no.ckpt"), "no.ckpt",
+                       "no such checkpoint")
+    unlabelled = tmp_path / "unl.h5"
+    write_toy_frames(unlabelled, n_frames=0, n_unlabelled=3)
+    assert_clean_error(run_cli("fit", "--config", CONFIG, "--data.frames", unlabelled), "unl.h5",
+                       "no labelled frames")
+    other = tmp_path / "other.h5"
+    write_toy_frames(other, n_frames=6, classes=("cup", "pen", "mug"))
+    assert_clean_error(run_cli("test", "--config", CONFIG, "--data.frames", other, "--ckpt_path", ckpt),
+                       "other.h5", "do not match")
+    assert_clean_error(run_cli("fit", *base, "--stage", "nope"), "--stage")
+
+
+def test_resume_from_last_checkpoint(trained):
+    work, frames = trained
+    last = work / "runs/egrasp/version_0/checkpoints/last.ckpt"
+    proc = run_cli("fit", "--config", CONFIG, "--data.frames", frames, *FAST, "--trainer.max_epochs", "3",
+                   "--ckpt_path", last, "--stage", "source", cwd=work)
+    assert proc.returncode == 0, proc.stderr
+    resumed = sorted((work / "runs/egrasp").glob("version_*/checkpoints/last.ckpt"))[-1]
+    assert torch.load(resumed, map_location="cpu", weights_only=True)["epoch"] == 2
+
+
+def test_ddp_two_processes_on_cpu(tmp_path):
+    frames = tmp_path / "toy.h5"
+    write_toy_frames(frames, n_frames=32, classes=("cup", "pen"))
+    proc = run_cli("fit", "--config", CONFIG, "--data.frames", frames, *FAST, "--trainer.max_epochs", "1",
+                   "--trainer.accelerator", "cpu", "--trainer.devices", "2", "--trainer.strategy", "ddp",
+                   cwd=tmp_path, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    run = tmp_path / "runs" / "egrasp" / "version_0"
+    assert (run / "checkpoints" / "best.ckpt").is_file()
+    rows = (run / "metrics.csv").read_text().splitlines()
+    header = rows[0].split(",")
+    assert "val/acc" in header and len(rows) >= 2
+    assert not Path(tmp_path / "runs" / "egrasp" / "version_1").exists()  # rank 1 logs nothing
