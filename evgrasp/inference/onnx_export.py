@@ -1,0 +1,95 @@
+"""Export a trained network to ONNX with its data contract in ``metadata_props``.
+
+The graph takes ``frames`` float32 (batch, C, H, W) in [0, 1] at the model's input size, with a
+dynamic batch axis, and returns ``logits`` (batch, num_classes) and ``box`` (batch, 4),
+normalised to [0, 1]. The :class:`ModelSpec` (model name, class names, input and sensor size,
+encoder settings) is stored as metadata so that ``predict`` and ``stream`` need nothing else.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import logging
+import os
+import warnings
+
+import numpy as np
+import torch
+from torch import nn
+
+from evgrasp.errors import EvgraspError
+from evgrasp.inference.spec import ModelSpec
+from evgrasp.utils import atomic_output
+
+INPUT_NAME = "frames"
+OUTPUT_NAMES = ("logits", "box")
+#: largest allowed |ONNX - PyTorch| on softmax probabilities and the normalised box (fp32)
+TOLERANCE = 1e-4
+
+
+def _export_proto(net: nn.Module, example: torch.Tensor, opset: int | None):
+    """The ONNX ModelProto of ``net``: torch.export-based exporter, TorchScript one as fallback."""
+    kwargs = dict(input_names=[INPUT_NAME], output_names=list(OUTPUT_NAMES))
+    if opset is not None:
+        kwargs["opset_version"] = opset
+    quiet = contextlib.redirect_stdout(io.StringIO())
+    logging.getLogger("torch.onnx").setLevel(logging.ERROR)
+    with quiet, warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            batch = torch.export.Dim("batch", min=1, max=4096)
+            program = torch.onnx.export(net, (example,), dynamo=True, verbose=False,
+                                        dynamic_shapes=({0: batch},), **kwargs)
+            return program.model_proto
+        except Exception:  # noqa: BLE001 - any failure of the new exporter: try the old one
+            import onnx
+
+            buf = io.BytesIO()
+            torch.onnx.export(net, (example,), buf, dynamo=False,
+                              dynamic_axes={INPUT_NAME: {0: "batch"}, "logits": {0: "batch"},
+                                            "box": {0: "batch"}}, **kwargs)
+            return onnx.load_from_string(buf.getvalue())
+
+
+def export_onnx(spec: ModelSpec, net: nn.Module, path: str | os.PathLike, force: bool = False,
+                opset: int | None = None, verify: bool = True) -> dict[str, float]:
+    """Write ``net`` as ONNX to ``path`` (atomically) and check it against PyTorch.
+
+    Returns the largest absolute differences found on a random batch (``prob``, ``box``);
+    a difference above :data:`TOLERANCE` is an error and nothing is written.
+    """
+    try:
+        import onnx
+    except ImportError:
+        raise EvgraspError("ONNX export needs the 'onnx' package: pip install 'evgrasp[deploy]'") from None
+    net = net.eval().float()
+    example = torch.rand(2, spec.in_channels, *spec.input_size)
+    proto = _export_proto(net, example, opset)
+    del proto.metadata_props[:]
+    for key, value in spec.to_metadata().items():
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = key, value
+    proto.producer_name = "evgrasp"
+    with atomic_output(path, force=force) as tmp:
+        onnx.save_model(proto, os.fspath(tmp))
+        diffs = compare_with_torch(tmp, net, spec) if verify else {}
+        if diffs and max(diffs.values()) > TOLERANCE:
+            raise EvgraspError(f"{path}: ONNX outputs differ from PyTorch by "
+                               f"{max(diffs.values()):.2e} (> {TOLERANCE:g}); not written")
+    return diffs
+
+
+def compare_with_torch(onnx_path: str | os.PathLike, net: nn.Module, spec: ModelSpec,
+                       batch: int = 3, seed: int = 0) -> dict[str, float]:
+    """Max |ONNX Runtime - PyTorch| of class probabilities and normalised box on random frames."""
+    from evgrasp.inference.onnx_runtime import OnnxBackend, softmax
+
+    rng = np.random.default_rng(seed)
+    x = rng.random((batch, spec.in_channels, *spec.input_size), dtype=np.float32)
+    backend = OnnxBackend(onnx_path, spec=spec)
+    logits_o, box_o = backend(x)
+    with torch.inference_mode():
+        logits_t, box_t = net(torch.from_numpy(x))
+    return {"prob": float(np.abs(softmax(logits_o) - softmax(logits_t.numpy())).max()),
+            "box": float(np.nan_to_num(np.abs(box_o - box_t.numpy())).max())}

@@ -1,0 +1,90 @@
+"""Run an ``evgrasp export``-ed model with ONNX Runtime (the optional ``evgrasp[deploy]`` extra)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from evgrasp.errors import EvgraspError
+from evgrasp.inference.spec import ModelSpec
+
+
+def usable_cores() -> int:
+    """CPU cores this process may run on (affinity-aware)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def softmax(logits: np.ndarray) -> np.ndarray:
+    """Row-wise softmax in float64, stable for large logits."""
+    z = np.asarray(logits, np.float64)
+    z = z - z.max(axis=1, keepdims=True)
+    e = np.exp(z)
+    return e / e.sum(axis=1, keepdims=True)
+
+
+def _ort():
+    try:
+        import onnxruntime
+    except ImportError:
+        raise EvgraspError("running .onnx models needs ONNX Runtime: "
+                           "pip install 'evgrasp[deploy]'") from None
+    return onnxruntime
+
+
+def read_onnx_spec(path: str | os.PathLike) -> ModelSpec:
+    """The :class:`ModelSpec` stored in an exported model's metadata."""
+    return OnnxBackend(path).spec
+
+
+class OnnxBackend:
+    """An ONNX Runtime session over an exported grasp model; ``backend(x) -> (logits, box)``.
+
+    ``threads`` is the intra-op thread count (default: the usable cores); inter-op parallelism
+    is off, since the graph is a single chain.
+    """
+
+    name = "onnxruntime"
+
+    def __init__(self, path: str | os.PathLike, threads: int | None = None,
+                 spec: ModelSpec | None = None):
+        ort = _ort()
+        path = Path(path)
+        if not path.is_file():
+            raise EvgraspError(f"{path}: no such ONNX model")
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = int(threads or usable_cores())
+        opts.inter_op_num_threads = 1
+        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        opts.log_severity_level = 3
+        try:
+            self.session = ort.InferenceSession(os.fspath(path), opts,
+                                                providers=["CPUExecutionProvider"])
+        except Exception as exc:  # noqa: BLE001 - ORT raises its own exception types
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise EvgraspError(f"{path}: not a readable ONNX model ({first[:160]})") from None
+        meta = self.session.get_modelmeta().custom_metadata_map
+        self.spec = spec or ModelSpec.from_metadata(str(path), meta)
+        inputs, outputs = self.session.get_inputs(), self.session.get_outputs()
+        if len(inputs) != 1 or len(outputs) != 2:
+            raise EvgraspError(f"{path}: expected 1 input and 2 outputs (logits, box), found "
+                               f"{len(inputs)} and {len(outputs)}")
+        shape = inputs[0].shape
+        want = [self.spec.in_channels, *self.spec.input_size]
+        if len(shape) != 4 or [s for s in shape[1:]] != want:
+            raise EvgraspError(f"{path}: input shape {shape} does not match the metadata "
+                               f"(batch, {', '.join(map(str, want))})")
+        self.input_name = inputs[0].name
+        self.output_names = [o.name for o in outputs]
+        self.threads = opts.intra_op_num_threads
+
+    def __call__(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Float32 frames (B, C, H, W) in [0, 1] -> logits (B, K), normalised box (B, 4)."""
+        logits, box = self.session.run(self.output_names,
+                                       {self.input_name: np.ascontiguousarray(x, np.float32)})
+        return logits, box

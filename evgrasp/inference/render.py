@@ -1,0 +1,138 @@
+"""Draw frames with predicted and true grasp boxes into a video or a folder of PNGs (OpenCV).
+
+Predicted box and class in red, true boxes and class in green. The picture is the frame at
+``scale`` times the sensor resolution; channels ``[frequency, sae, lif]`` are shown as R, G, B.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from evgrasp.errors import EvgraspError
+from evgrasp.utils import atomic_output
+
+VIDEO_CODECS = {".mp4": "mp4v", ".avi": "MJPG", ".mkv": "mp4v"}
+PRED_BGR = (40, 40, 255)
+TRUE_BGR = (60, 220, 60)
+
+
+def frame_image(frame: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """A BGR uint8 image (H, W, 3) of one (C, h, w) frame, scaled to ``size`` (W, H)."""
+    c = frame.shape[0]
+    if c == 1:
+        rgb = np.repeat(frame[:1], 3, axis=0)
+    elif c == 2:
+        rgb = np.concatenate([frame, np.zeros_like(frame[:1])])
+    else:
+        rgb = frame[:3]
+    bgr = np.ascontiguousarray(rgb[::-1].transpose(1, 2, 0), np.uint8)
+    return cv2.resize(bgr, size, interpolation=cv2.INTER_NEAREST)
+
+
+def _rect(img: np.ndarray, box: np.ndarray, scale: float, color: tuple[int, int, int]) -> None:
+    if not np.all(np.isfinite(box)):
+        return
+    x0, y0, x1, y1 = (int(round(v * scale)) for v in box)
+    cv2.rectangle(img, (x0, y0), (x1, y1), color, 2)
+
+
+def _text(img: np.ndarray, text: str, row: int, color: tuple[int, int, int]) -> None:
+    org = (6, 18 + 18 * row)
+    cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 3, cv2.LINE_AA)
+    cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, 0.5, color, 1, cv2.LINE_AA)
+
+
+def draw(frame: np.ndarray, sensor_size: tuple[int, int], pred_class: str, prob: float,
+         pred_box: np.ndarray, true_class: str | None = None,
+         true_boxes: Sequence[np.ndarray] | np.ndarray = (), iou: float | None = None,
+         scale: float = 2.0) -> np.ndarray:
+    """One annotated BGR image; boxes are in sensor pixels (x_min, y_min, x_max, y_max)."""
+    w, h = sensor_size
+    img = frame_image(frame, (int(round(w * scale)), int(round(h * scale))))
+    for box in np.asarray(true_boxes, np.float64).reshape(-1, 4):
+        _rect(img, box, scale, TRUE_BGR)
+    _rect(img, np.asarray(pred_box, np.float64), scale, PRED_BGR)
+    _text(img, f"pred {pred_class} {prob:.2f}", 0, PRED_BGR)
+    if true_class is not None:
+        extra = f" IoU {iou:.2f}" if iou is not None and np.isfinite(iou) else ""
+        _text(img, f"true {true_class}{extra}", 1, TRUE_BGR)
+    return img
+
+
+class FrameSink:
+    """Writes annotated images to ``path``: a video for .mp4/.avi/.mkv, else a folder of PNGs.
+
+    Nothing appears at ``path`` until :meth:`close` after a successful run (the video is made in
+    a temporary file beside it, the PNGs in a temporary folder).
+    """
+
+    def __init__(self, path: str | os.PathLike, fps: float, force: bool = False):
+        self.path = Path(path)
+        self.fps = float(fps)
+        self.count = 0
+        self._atomic = atomic_output(self.path, force=force)
+        self._tmp = self._atomic.__enter__()
+        self.is_video = self.path.suffix.lower() in VIDEO_CODECS
+        self._writer = None
+        self._video_tmp: Path | None = None
+        if not self.is_video:
+            self._tmp.mkdir()
+
+    def write(self, image: np.ndarray) -> None:
+        if self.is_video:
+            if self._writer is None:
+                fd, name = tempfile.mkstemp(suffix=self.path.suffix, dir=self.path.parent,
+                                            prefix=f".{self.path.stem}.")
+                os.close(fd)
+                self._video_tmp = Path(name)
+                codec = cv2.VideoWriter_fourcc(*VIDEO_CODECS[self.path.suffix.lower()])
+                h, w = image.shape[:2]
+                self._writer = cv2.VideoWriter(name, codec, self.fps, (w, h))
+                if not self._writer.isOpened():
+                    self._abort()
+                    raise EvgraspError(f"{self.path}: OpenCV cannot write this video format")
+            self._writer.write(image)
+        elif not cv2.imwrite(str(self._tmp / f"frame_{self.count:06d}.png"), image):
+            raise EvgraspError(f"{self.path}: cannot write PNG images there")
+        self.count += 1
+
+    def _abort(self) -> None:
+        if self._writer is not None:
+            self._writer.release()
+            self._writer = None
+        if self._video_tmp is not None and self._video_tmp.exists():
+            self._video_tmp.unlink()
+
+    def close(self, ok: bool = True) -> None:
+        """Finish (``ok``) or discard what was written."""
+        if self._writer is not None:
+            self._writer.release()
+            self._writer = None
+        if ok and self.is_video:
+            if self._video_tmp is None:
+                self.close(ok=False)
+                raise EvgraspError(f"{self.path}: no windows to render; no video written")
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(self._video_tmp, 0o666 & ~umask)  # mkstemp made it private
+            os.replace(self._video_tmp, self._tmp)
+        self._abort()
+        if ok:
+            self._atomic.__exit__(None, None, None)
+        else:
+            try:
+                self._atomic.__exit__(EvgraspError, EvgraspError("aborted"), None)
+            except EvgraspError:
+                pass
+
+    def __enter__(self) -> FrameSink:
+        return self
+
+    def __exit__(self, exc_type, *rest) -> None:
+        self.close(ok=exc_type is None)

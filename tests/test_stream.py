@@ -1,0 +1,139 @@
+"""``evgrasp stream``: replayed and live (DV network) sources, drops instead of blocking."""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+from conftest import assert_clean_error, run_cli
+from test_infer_support import infer_inputs
+
+from evgrasp.errors import EvgraspError
+from evgrasp.inference import Predictor
+from evgrasp.inference.stream import DropOldestQueue, RecordingSource, open_source, run_stream
+from evgrasp.io import read_events
+
+
+@pytest.fixture(scope="session")
+def infer_data(tmp_path_factory):
+    return infer_inputs(tmp_path_factory)
+
+
+def _free_port() -> int:
+    """A localhost port nobody listens on (bound, then released)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_drop_oldest_queue_never_blocks_and_counts():
+    q = DropOldestQueue(2)
+    for i in range(5):
+        q.put(i)
+    assert q.dropped == 3 and [q.get(), q.get()] == [3, 4]
+    with pytest.raises(EvgraspError):
+        DropOldestQueue(0)
+
+
+def test_fast_replay_predicts_every_window_like_predict(infer_data):
+    proc = run_cli("stream", infer_data["recording"], infer_data["ckpt"], "--json",
+                   "--as-fast-as-possible", check=True)
+    lines = [json.loads(line) for line in proc.stdout.splitlines()]
+    rows, summary = lines[:-1], lines[-1]["summary"]
+    assert summary["windows"] == summary["predicted"] == len(rows) == 26
+    assert summary["dropped"] == 0 and summary["latency_ms"]["p50"] > 0
+    preds = Predictor.from_checkpoint(infer_data["ckpt"]).predict_events(
+        read_events(infer_data["recording"]))
+    assert [r["t_end_us"] for r in rows] == preds.t_end_us.tolist()
+    assert [r["class"] for r in rows] == [preds.class_name(i) for i in range(len(preds))]
+    np.testing.assert_allclose([r["box"] for r in rows], preds.box, atol=0.01)
+
+
+def test_real_time_replay_drops_the_oldest_windows_when_the_consumer_is_slow(infer_data):
+    predictor = Predictor.from_checkpoint(infer_data["ckpt"])
+    seen: list[int] = []
+
+    def slow_consumer(row: dict) -> None:  # e.g. a robot controller that takes 40 ms
+        seen.append(row["t_end_us"])
+        time.sleep(0.04)
+
+    source = RecordingSource(infer_data["recording"], real_time=True)
+    stats = run_stream(predictor, source, slow_consumer, queue_size=1)
+    assert stats.windows == 26 and stats.dropped > 0
+    assert stats.predicted + stats.dropped == stats.windows == len(seen) + stats.dropped
+    assert seen == sorted(seen)
+    all_ends = predictor.predict_events(read_events(infer_data["recording"])).t_end_us
+    assert seen[-1] == all_ends[-1]  # the newest window is never the one dropped
+    assert stats.wall_s >= 0.12  # paced by the recording's clock (0.13 s of events)
+    assert min(stats.latencies_ms) >= 0
+
+
+def test_max_windows_stops_early(infer_data):
+    predictor = Predictor.from_checkpoint(infer_data["ckpt"])
+    source = open_source(str(infer_data["recording"]), as_fast_as_possible=True)
+    stats = run_stream(predictor, source, lambda row: None, max_windows=4)
+    assert stats.windows == stats.predicted == 4
+
+
+def test_unreachable_stream_is_a_clean_error(infer_data):
+    url = f"tcp://127.0.0.1:{_free_port()}"
+    assert_clean_error(run_cli("stream", url, infer_data["ckpt"]), url, "cannot connect")
+    with pytest.raises(EvgraspError, match="tcp://HOST:PORT"):
+        open_source("tcp://nowhere")
+
+
+WRITER = textwrap.dedent("""
+    import sys, time
+    import dv_processing as dv
+    from evgrasp.io import read_events
+    port, path = int(sys.argv[1]), sys.argv[2]
+    ev = read_events(path)
+    stream = dv.io.Stream.EventStream(0, "events", "DAVIS346_loopback", ev.sensor_size)
+    writer = dv.io.NetworkWriter("127.0.0.1", port, stream)
+    print("listening", flush=True)
+    deadline = time.time() + 60
+    while writer.getClientCount() == 0 and time.time() < deadline:
+        time.sleep(0.01)
+    start, t0 = time.perf_counter(), int(ev.t[0])
+    for a in range(0, len(ev), 2000):          # 2000-event packets at the recording's pace
+        part = ev[a:a + 2000]
+        store = dv.EventStore()
+        for t, x, y, p in zip(part.t.tolist(), part.x.tolist(), part.y.tolist(), part.p.tolist()):
+            store.push_back(t, x, y, bool(p))
+        delay = start + (int(part.t[-1]) - t0) / 1e6 - time.perf_counter()
+        if delay > 0:
+            time.sleep(delay)
+        writer.writeEvents(store)
+    while writer.getQueuedPacketCount():
+        time.sleep(0.01)
+    time.sleep(0.2)
+    import os
+    os._exit(0)
+""")
+
+
+def test_live_dv_network_stream_on_localhost(infer_data):
+    """A real DV network stream (dv-processing's NetworkWriter in another process)."""
+    port = _free_port()
+    writer = subprocess.Popen([sys.executable, "-c", WRITER, str(port),
+                               str(infer_data["recording"])], stdout=subprocess.PIPE, text=True)
+    try:
+        assert writer.stdout.readline().strip() == "listening"
+        proc = run_cli("stream", f"tcp://127.0.0.1:{port}", infer_data["ckpt"], "--json",
+                       timeout=120)
+    finally:
+        writer.kill()
+        writer.wait()
+    assert proc.returncode == 0, proc.stderr
+    lines = [json.loads(line) for line in proc.stdout.splitlines()]
+    summary = lines[-1]["summary"]
+    # every window of the 0.13 s recording but the last, which no later event closes until the
+    # stream ends (then it is flushed)
+    assert summary["windows"] == 26 and summary["predicted"] + summary["dropped"] == 26
+    assert all(r["class"] in ("cup", "pen") for r in lines[:-1])

@@ -1,0 +1,191 @@
+"""Inference speed of CSA-AIncepNet on the CPU: per-window latency (encode + inference, batch 1)
+for PyTorch eager fp32, PyTorch bf16 + channels-last and ONNX Runtime, throughput at batch 16 and
+64, and the compute limit from the model's FLOPs and the CPU's measured matmul peak.
+
+    .venv/bin/python tools/bench_infer.py [--threads 2] [--sizes 224,96] [--repeats 60]
+
+Windows are the 20 ms windows of a real DAVIS346 recording (../shared/data), each pushed through
+a StreamEncoder and then predicted, timed end to end. Prints a Markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from evgrasp.encode import EncoderConfig, StreamEncoder  # noqa: E402
+from evgrasp.inference import ModelSpec, Predictor, TorchBackend, preprocess  # noqa: E402
+from evgrasp.inference.onnx_export import export_onnx  # noqa: E402
+from evgrasp.inference.onnx_runtime import OnnxBackend  # noqa: E402
+from evgrasp.io import read_events  # noqa: E402
+from evgrasp.models import build_model  # noqa: E402
+
+RECORDING = ROOT.parent / "shared" / "data" / "davis346_aestream.aedat4"
+NUM_CLASSES = 91  # E-Grasp
+
+
+def cpu_model() -> str:
+    for line in Path("/proc/cpuinfo").read_text().splitlines():
+        if line.startswith("model name"):
+            return line.split(":", 1)[1].strip()
+    return platform.processor() or "unknown"
+
+
+def matmul_peak(dtype: torch.dtype, n: int = 2048, seconds: float = 1.5) -> float:
+    """Practical peak GFLOP/s: a large square matmul, best of repeated runs."""
+    a, b = torch.rand(n, n).to(dtype), torch.rand(n, n).to(dtype)
+    a @ b
+    best, end = float("inf"), time.perf_counter() + seconds
+    while time.perf_counter() < end:
+        t = time.perf_counter()
+        a @ b
+        best = min(best, time.perf_counter() - t)
+    return 2 * n**3 / best / 1e9
+
+
+def model_flops(net: torch.nn.Module, input_size: tuple[int, int]) -> float:
+    """FLOPs (2 per multiply-add) of one frame, counted by torch.utils.flop_counter."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    counter = FlopCounterMode(display=False)
+    with counter, torch.inference_mode():
+        net(torch.zeros(1, 3, *input_size))
+    return float(counter.get_total_flops())
+
+
+def windows_of_recording() -> list:
+    """The recording cut at 20 ms window ends: pushing piece k closes window k."""
+    events = read_events(RECORDING)
+    t0 = int(events.t[0])
+    ends = np.arange(t0 + 20_000, int(events.t[-1]) + 1, 20_000)
+    cuts = np.searchsorted(events.t, ends)
+    return [events[int(a):int(b)] for a, b in zip([0, *cuts[:-1]], cuts, strict=True)], events
+
+
+def latency(predictor: Predictor, pieces: list, sensor_size, repeats: int) -> np.ndarray:
+    """Milliseconds per window for encode (StreamEncoder.push) + preprocess + inference."""
+    cfg = EncoderConfig()
+    out = []
+    while len(out) < repeats:
+        enc = StreamEncoder(cfg, sensor_size)
+        for piece in pieces:
+            t = time.perf_counter()
+            frames, _, _ = enc.push(piece)
+            if len(frames):
+                predictor.predict_frames(frames[-1:], sensor_size=sensor_size)
+                out.append((time.perf_counter() - t) * 1e3)
+    return np.asarray(out[2:])  # the first windows include one-off allocation
+
+
+def encode_only(pieces: list, sensor_size, repeats: int) -> np.ndarray:
+    out = []
+    while len(out) < repeats:
+        enc = StreamEncoder(EncoderConfig(), sensor_size)
+        for piece in pieces:
+            t = time.perf_counter()
+            enc.push(piece)
+            out.append((time.perf_counter() - t) * 1e3)
+    return np.asarray(out[2:])
+
+
+def preprocess_ms(sensor_size, n: int = 50) -> float:
+    frame = np.random.default_rng(0).integers(0, 255, (1, 3, sensor_size[1], sensor_size[0]),
+                                              dtype=np.uint8)
+    t = time.perf_counter()
+    for _ in range(n):
+        preprocess(frame, (224, 224))
+    return (time.perf_counter() - t) / n * 1e3
+
+
+def throughput(backend, input_size, batch: int, seconds: float = 3.0) -> float:
+    """Frames per second of inference alone on preprocessed batches."""
+    x = np.random.default_rng(0).random((batch, 3, *input_size), dtype=np.float32)
+    backend(x)
+    n, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds or n == 0:
+        backend(x)
+        n += batch
+    return n / (time.perf_counter() - start)
+
+
+def demo_input_size() -> tuple[int, int] | None:
+    path = ROOT / "configs" / "demo.yaml"
+    if not path.is_file():
+        return None
+    import yaml
+
+    size = (yaml.safe_load(path.read_text()).get("model") or {}).get("input_size")
+    return (int(size[0]), int(size[1])) if size else None
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--sizes", default=None, help="comma list of square input sizes "
+                    "(default: 224 and the demo config's)")
+    ap.add_argument("--repeats", type=int, default=60, help="timed windows per path")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    sizes = [(224, 224)]
+    if args.sizes:
+        sizes = [(int(s), int(s)) for s in args.sizes.split(",")]
+    elif demo_input_size() and demo_input_size() != (224, 224):
+        sizes.append(demo_input_size())
+
+    pieces, events = windows_of_recording()
+    sensor = events.sensor_size
+    load = os.getloadavg()
+    peak32, peak16 = matmul_peak(torch.float32), matmul_peak(torch.bfloat16)
+    print(f"Machine: {cpu_model()}, {os.cpu_count()} cores visible, {args.threads} threads; "
+          f"torch {torch.__version__}; load average before the run "
+          f"{load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f}")
+    print(f"Matmul peak (2048^2, best run): fp32 {peak32:.0f} GFLOP/s, bf16 {peak16:.0f} GFLOP/s")
+    print(f"Windows: 20 ms windows of {RECORDING.name} ({len(events) / len(pieces):.0f} events "
+          f"per window), encoded frequency+SAE+LIF at {sensor[0]}x{sensor[1]}\n")
+    print("| input | path | latency median (ms) | latency p99 (ms) | batch 16 (frames/s) | "
+          "batch 64 (frames/s) | GFLOP/frame | compute limit (ms) | median / limit |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    with tempfile.TemporaryDirectory() as tmp:
+        for size in sizes:
+            torch.manual_seed(0)
+            net = build_model("csa_aincepnet", NUM_CLASSES, 3, size).eval()
+            flops = model_flops(net, size)
+            spec = ModelSpec("csa_aincepnet", NUM_CLASSES,
+                             tuple(f"c{i}" for i in range(NUM_CLASSES)), 3, size, sensor,
+                             EncoderConfig().to_attrs())
+            onnx_path = Path(tmp) / f"m{size[0]}.onnx"
+            export_onnx(spec, net, onnx_path)
+            paths = [("PyTorch eager fp32", TorchBackend(net), peak32),
+                     ("PyTorch bf16 + channels-last",
+                      TorchBackend(build_model("csa_aincepnet", NUM_CLASSES, 3, size).eval(),
+                                   "bf16", channels_last=True), peak16),
+                     ("ONNX Runtime fp32", OnnxBackend(onnx_path, threads=args.threads), peak32)]
+            for name, backend, peak in paths:
+                predictor = Predictor(spec, backend)
+                lat = latency(predictor, pieces, sensor, args.repeats)
+                tp = [throughput(backend, size, b) for b in (16, 64)]
+                limit = flops / (peak * 1e9) * 1e3
+                med = float(np.median(lat))
+                print(f"| {size[0]}x{size[1]} | {name} | {med:.1f} | "
+                      f"{np.percentile(lat, 99):.1f} | {tp[0]:.0f} | {tp[1]:.0f} | "
+                      f"{flops / 1e9:.2f} | {limit:.1f} | {med / limit:.1f}x |", flush=True)
+    enc_ms = encode_only(pieces, sensor, args.repeats)
+    print(f"\nEncode alone (StreamEncoder.push of one window's events): median "
+          f"{np.median(enc_ms):.2f} ms, p99 {np.percentile(enc_ms, 99):.2f} ms; preprocessing "
+          f"(resize to 224x224): {preprocess_ms(sensor):.2f} ms")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
