@@ -1,0 +1,119 @@
+"""Numba kernels of the readers: one pass per block decodes, unwraps and checks the events.
+
+Each kernel returns counters instead of raising, so that the Python side can build a
+:class:`~evgrasp.errors.FormatError` with the file name and byte offset.
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+WRAP_HALF = np.int64(1) << 31
+
+
+@nb.njit(cache=True, nogil=True)
+def check_block(t, x, y, width, height, last_t, has_last):
+    """(first bad index or -1, steps back, largest step back, index of it, last t).
+
+    ``last_t`` is the previous block's last timestamp (if ``has_last``).
+    """
+    bad = -1
+    n_back = 0
+    worst = 0
+    worst_i = -1
+    prev = last_t if has_last else (t[0] if len(t) else 0)
+    for i in range(len(t)):
+        xi = x[i]
+        yi = y[i]
+        if bad < 0 and (xi < 0 or xi >= width or yi < 0 or yi >= height):
+            bad = i
+        step = t[i] - prev
+        if step < 0:
+            n_back += 1
+            if -step > worst:
+                worst = -step
+                worst_i = i
+        prev = t[i]
+    return bad, n_back, worst, worst_i, prev
+
+
+@nb.njit(cache=True, nogil=True)
+def copy_fields(ts, xs, ys, ps, out_t, out_x, out_y, out_p, start):
+    """Copy strided record fields (a dv-processing batch) into contiguous arrays at ``start``."""
+    for i in range(len(ts)):
+        out_t[start + i] = ts[i]
+        out_x[start + i] = xs[i]
+        out_y[start + i] = ys[i]
+        out_p[start + i] = ps[i]
+    return start + len(ts)
+
+
+@nb.njit(cache=True, nogil=True)
+def decode_davis_aedat2(buf, n, width, height, prev_raw, has_prev, wrap_us,
+                        out_t, out_x, out_y, out_p, out_src):
+    """Decode ``n`` big-endian jAER DAVIS (address, timestamp) pairs from the bytes ``buf``.
+
+    Keeps DVS events (bit 31 and bit 10 clear), mirrors to top-left, unwraps the 32-bit time.
+    Returns (kept, APS/IMU skipped, external skipped, wraps, last raw t, wrap_us).
+    ``out_src[k]`` is the index of kept event k in the block (for error offsets).
+    """
+    k = 0
+    n_aps = 0
+    n_ext = 0
+    wraps = 0
+    for i in range(n):
+        j = 8 * i
+        addr = ((np.uint32(buf[j]) << 24) | (np.uint32(buf[j + 1]) << 16)
+                | (np.uint32(buf[j + 2]) << 8) | np.uint32(buf[j + 3]))
+        if addr & np.uint32(0x80000000):
+            n_aps += 1
+            continue
+        if addr & np.uint32(0x400):
+            n_ext += 1
+            continue
+        raw = np.int64((np.uint32(buf[j + 4]) << 24) | (np.uint32(buf[j + 5]) << 16)
+                       | (np.uint32(buf[j + 6]) << 8) | np.uint32(buf[j + 7]))
+        if has_prev:
+            step = raw - prev_raw
+            if step < -WRAP_HALF:
+                wraps += 1
+                wrap_us += np.int64(1) << 32
+            elif step > WRAP_HALF:
+                wraps -= 1
+                wrap_us -= np.int64(1) << 32
+        prev_raw = raw
+        has_prev = True
+        out_t[k] = raw + wrap_us
+        out_x[k] = (width - 1) - np.int64((addr >> np.uint32(12)) & np.uint32(0x3FF))
+        out_y[k] = (height - 1) - np.int64((addr >> np.uint32(22)) & np.uint32(0x1FF))
+        out_p[k] = (addr >> np.uint32(11)) & np.uint32(1)
+        out_src[k] = i
+        k += 1
+    return k, n_aps, n_ext, wraps, prev_raw, wrap_us
+
+
+@nb.njit(cache=True, nogil=True)
+def decode_polarity_aedat3(words, counts, overflows, out_t, out_x, out_y, out_p, out_src):
+    """Decode cAER polarity events (uint32 data, int32 ts pairs) of several packets at once.
+
+    Returns (kept, invalid skipped); ``out_src[k]`` = index of kept event k in ``words``/2.
+    """
+    k = 0
+    n_invalid = 0
+    e = 0
+    for packet in range(len(counts)):
+        high = np.int64(overflows[packet]) << 31
+        for _ in range(counts[packet]):
+            data = words[2 * e]
+            if data & np.uint32(1):
+                out_t[k] = high | np.int64(words[2 * e + 1] & np.uint32(0x7FFFFFFF))
+                out_x[k] = np.int64(data >> np.uint32(17))
+                out_y[k] = np.int64((data >> np.uint32(2)) & np.uint32(0x7FFF))
+                out_p[k] = (data >> np.uint32(1)) & np.uint32(1)
+                out_src[k] = e
+                k += 1
+            else:
+                n_invalid += 1
+            e += 1
+    return k, n_invalid

@@ -1,0 +1,55 @@
+"""Tell an event file's format from its first bytes (the magic line), never from its name."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from evgrasp.errors import FormatError
+
+FORMATS = ("aedat2", "aedat3", "aedat4", "npy")
+#: output extension -> format written by :func:`evgrasp.io.write_recording`
+EXTENSIONS = {".aedat": "aedat2", ".aedat2": "aedat2", ".aedat3": "aedat3", ".aedat4": "aedat4",
+              ".npy": "npy"}
+
+
+def detect_format(path: str | os.PathLike) -> str:
+    """"aedat2" | "aedat3" | "aedat4" | "npy" from the magic line; FormatError otherwise."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            head = f.read(64)
+    except IsADirectoryError:
+        raise FormatError(path, "is a directory, not an event file") from None
+    except FileNotFoundError:
+        raise FormatError(path, "no such file") from None
+    except OSError as exc:
+        raise FormatError(path, f"cannot read: {exc.strerror or exc}") from None
+    if not head:
+        raise FormatError(path, "file is empty", 0)
+    if head.startswith(b"\x93NUMPY"):
+        return "npy"
+    if head.startswith(b"#!AER-DAT"):
+        version = head[9:12]
+        if version == b"2.0":
+            return "aedat2"
+        if version == b"3.1":
+            return "aedat3"
+        if version == b"4.0":
+            return "aedat4"
+        shown = head[:16].split(b"\n")[0].strip().decode("latin1")
+        if version == b"3.0":
+            raise FormatError(path, f"AEDAT 3.0 ({shown!r}) is not supported; convert it with "
+                                    "DV or cAER to AEDAT 3.1 or 4.0", 0)
+        raise FormatError(path, f"unsupported AEDAT version {shown!r}", 0)
+    raise FormatError(path, "no AEDAT magic line ('#!AER-DAT2.0', '3.1' or '4.0') and not a "
+                            ".npy file (AEDAT 1.0 and raw files are not supported)", 0)
+
+
+def format_for_output(path: str | os.PathLike) -> str:
+    """The format that a file named ``path`` is written in (by its extension)."""
+    suffix = Path(path).suffix.lower()
+    if suffix not in EXTENSIONS:
+        raise FormatError(path, f"unknown output extension {suffix!r} (use .aedat for AEDAT 2.0, "
+                                ".aedat3, .aedat4 or .npy)")
+    return EXTENSIONS[suffix]

@@ -1,0 +1,69 @@
+"""`evgrasp info` and `evgrasp convert` through the real console script."""
+
+from __future__ import annotations
+
+import json
+
+from conftest import assert_clean_error, run_cli
+
+from evgrasp.io import read_events
+
+
+def test_info_json_of_the_real_recording(davis346_aedat4):
+    proc = run_cli("info", davis346_aedat4, "--json", check=True)
+    info = json.loads(proc.stdout)
+    assert info["format"] == "aedat4" and info["camera"] == "DAVIS346_00000104"
+    assert (info["width"], info["height"], info["events"]) == (346, 260, 117_667)
+    assert info["t_start_us"] == 1633953690975950 and info["t_end_us"] == 1633953691105949
+    assert abs(info["duration_s"] - 0.129999) < 1e-9
+    assert round(info["on_fraction"], 3) == 0.615 and info["skipped_non_polarity"] == 0
+
+
+def test_info_text_and_header_only_file(davis346_header_only):
+    proc = run_cli("info", davis346_header_only, check=True)
+    assert "aedat2" in proc.stdout and "346 x 260" in proc.stdout and "events      0" in proc.stdout
+    info = json.loads(run_cli("info", "--json", davis346_header_only, check=True).stdout)
+    assert info["events"] == 0 and info["t_start_us"] is None
+
+
+def test_convert_chain_keeps_every_event(davis346_aedat4, tmp_path):
+    src = davis346_aedat4
+    for name in ("a.aedat", "b.aedat3", "c.npy", "d.aedat4"):
+        proc = run_cli("convert", src, tmp_path / name, "--chunk", "30000", check=True)
+        assert "wrote 117,667 events" in proc.stdout
+        src = tmp_path / name
+    assert read_events(src).equals(read_events(davis346_aedat4))
+    assert json.loads(run_cli("info", "--json", src, check=True).stdout)["camera"] == \
+        "DAVIS346_00000104"
+
+
+def test_convert_refuses_existing_output_without_force(davis346_aedat4, tmp_path):
+    out = tmp_path / "x.aedat3"
+    run_cli("convert", davis346_aedat4, out, "--quiet", check=True)
+    assert_clean_error(run_cli("convert", davis346_aedat4, out), "already exists")
+    run_cli("convert", davis346_aedat4, out, "--force", "--quiet", check=True)
+
+
+def test_cli_bad_input_is_one_line_and_status_2(tmp_path):
+    empty = tmp_path / "empty.aedat4"
+    empty.write_bytes(b"")
+    assert_clean_error(run_cli("info", empty), str(empty), "(byte 0)", "file is empty")
+    junk = tmp_path / "junk.aedat"
+    junk.write_bytes(b"not an event file\n")
+    assert_clean_error(run_cli("info", junk), "no AEDAT magic line")
+    assert_clean_error(run_cli("info", tmp_path / "missing.aedat"), "no such file")
+    assert_clean_error(run_cli("convert", junk, tmp_path / "o.txt"), "no AEDAT magic line")
+    trunc = tmp_path / "t.aedat4"
+    trunc.write_bytes(b"#!AER-DAT4.0\r\n\x10\x00")
+    assert_clean_error(run_cli("info", trunc), "AEDAT 4.0")
+    assert not (tmp_path / "o.txt").exists()
+
+
+def test_truncated_tail_is_a_warning_not_an_error(davis346_aedat4, tmp_path):
+    out = tmp_path / "t.aedat"
+    run_cli("convert", davis346_aedat4, out, "--quiet", check=True)
+    out.write_bytes(out.read_bytes()[:-3])
+    proc = run_cli("info", "--json", out, check=True)
+    assert json.loads(proc.stdout)["events"] == 117_666
+    assert proc.stderr.startswith("evgrasp: warning:") and "dropped 5 bytes" in proc.stderr
+    assert run_cli("info", "--quiet", out, check=True).stderr == ""

@@ -1,0 +1,203 @@
+"""Benchmark of the event-file readers against their peers (a benchmark, not a test).
+
+Tiles the real DAVIS346 recording to >= 20 M events, writes it as AEDAT 2.0, 3.1, 4.0 and
+.npy, and reads each file in a fresh subprocess per reader, reporting M events/s and peak
+memory (``ru_maxrss``). Then writes a 100 M event file per streaming format and shows that our
+readers' peak memory does not grow with the file. Prints one Markdown table; files are made in
+a temporary folder and deleted afterwards.
+
+    .venv/bin/python tools/bench_io.py [--events 20000000] [--big 100000000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+SOURCE = ROOT.parent / "shared" / "data" / "davis346_aestream.aedat4"
+EXT = {"aedat2": ".aedat", "aedat3": ".aedat3", "aedat4": ".aedat4", "npy": ".npy"}
+#: format -> readers: "ours" and the peers that read that format
+READERS = {
+    "aedat2": ["ours", "tonic.read_davis_346"],
+    # tonic 1.7's read_dvs_red itself fails (unpacks 2 of the 3 header values), so the peer is
+    # its reading function get_aer_events_from_file with read_dvs_red's bit decoding
+    "aedat3": ["ours", "tonic.get_aer_events_from_file"],
+    "aedat4": ["ours", "dv-processing", "aedat", "tonic.read_aedat4"],
+    "npy": ["ours", "numpy.load"],
+}
+
+
+def _rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def measure(reader: str, path: str) -> dict:
+    """Run one reader over the whole file (in this fresh process) and report."""
+    if reader == "ours":
+        from evgrasp.io import open_recording
+
+        warm = open_recording(path)  # loads the Numba kernels from their cache
+        next(iter(warm.chunks(1000)), None)
+        del warm
+    elif reader.startswith("tonic"):
+        import tonic.io  # noqa: F401
+    elif reader == "dv-processing":
+        import dv_processing as dv
+    elif reader == "aedat":
+        import aedat
+    import numpy as np
+
+    base = _rss_mb()
+    start = time.perf_counter()
+    if reader == "ours":
+        rec = open_recording(path)
+        n = sum(len(chunk) for chunk in rec.chunks())
+    elif reader == "tonic.read_davis_346":
+        n = len(tonic.io.read_davis_346(path)[-1])
+    elif reader == "tonic.get_aer_events_from_file":
+        version, data_start, _ = tonic.io.read_aedat_header_from_file(path)
+        raw = tonic.io.get_aer_events_from_file(path, version, data_start)
+        addr = raw["address"]
+        events = tonic.io.make_structured_array((addr >> 17) & 0x7FFF, (addr >> 2) & 0x7FFF,
+                                                raw["timeStamp"], (addr >> 1) & 0x1)
+        n = len(events)
+    elif reader == "tonic.read_aedat4":
+        n = len(tonic.io.read_aedat4(path))
+    elif reader == "dv-processing":
+        rec, n = dv.io.MonoCameraRecording(path), 0
+        while (batch := rec.getNextEventBatch()) is not None:
+            n += len(batch.numpy())
+    elif reader == "aedat":
+        n = sum(len(p["events"]) for p in aedat.Decoder(path) if "events" in p)
+    elif reader == "numpy.load":
+        n = len(np.load(path))
+    else:
+        raise SystemExit(f"unknown reader {reader}")
+    seconds = time.perf_counter() - start
+    return {"events": n, "seconds": seconds, "peak_mb": _rss_mb(), "base_mb": base}
+
+
+def run_reader(reader: str, path: Path, repeat: int) -> dict:
+    """Best of ``repeat`` fresh subprocesses (the file is in the page cache for all)."""
+    best = None
+    for _ in range(repeat):
+        with open(path, "rb") as f:
+            while f.read(1 << 24):
+                pass
+        proc = subprocess.run([sys.executable, __file__, "--measure", reader, str(path)],
+                              capture_output=True, text=True, check=True)
+        result = json.loads(proc.stdout.strip().splitlines()[-1])
+        if best is None or result["seconds"] < best["seconds"]:
+            best = result
+    return best
+
+
+def write_tiled(path: Path, n_events: int) -> int:
+    """The real recording repeated (each copy shifted past the previous one) to n_events."""
+    import numpy as np
+
+    from evgrasp.events import Events
+    from evgrasp.io import read_events, write_recording
+
+    base = read_events(SOURCE)
+    span = int(base.t[-1] - base.t[0]) + 1
+    tiles = -(-n_events // len(base))
+
+    def chunks():
+        for k in range(tiles):
+            yield Events(base.t + np.int64(k) * span, base.x, base.y, base.p, base.sensor_size,
+                         base.camera)
+
+    return write_recording(path, chunks(), base.sensor_size, base.camera)
+
+
+def machine() -> str:
+    model = "unknown CPU"
+    with open("/proc/cpuinfo") as f:
+        for line in f:
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    load = os.getloadavg()
+    return (f"{model}, {os.cpu_count()} cores, load average {load[0]:.1f} at start "
+            f"(shared machine), Python {platform.python_version()}")
+
+
+def versions() -> str:
+    from importlib.metadata import version
+
+    names = ["numpy", "numba", "dv-processing", "aedat", "tonic"]
+    return ", ".join(f"{n} {version(n)}" for n in names)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--events", type=int, default=20_000_000)
+    parser.add_argument("--big", type=int, default=100_000_000,
+                        help="events of the memory-flatness file (0: skip)")
+    parser.add_argument("--big-formats", default="aedat2,aedat3,npy",
+                        help="formats of the big file (aedat4 writes at only ~3 M ev/s)")
+    parser.add_argument("--repeat", type=int, default=2)
+    parser.add_argument("--workdir", type=Path, default=None)
+    parser.add_argument("--measure", nargs=2, metavar=("READER", "PATH"), help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.measure:
+        print(json.dumps(measure(*args.measure)))
+        return
+
+    work = Path(tempfile.mkdtemp(prefix="evgrasp_bench_", dir=args.workdir))
+    rows = []
+    t_bench = time.perf_counter()
+    try:
+        print(f"machine: {machine()}\nlibraries: {versions()}\n", file=sys.stderr)
+        for fmt in READERS:  # ours on a copy of the real recording: the memory floor
+            path = work / f"real{EXT[fmt]}"
+            write_tiled(path, 1)
+            rows.append((fmt, "ours", run_reader("ours", path, 1), path.stat().st_size))
+            path.unlink()
+        for fmt, readers in READERS.items():
+            path = work / f"tiled{EXT[fmt]}"
+            t0 = time.perf_counter()
+            n = write_tiled(path, args.events)
+            print(f"wrote {n:,} events as {fmt} in {time.perf_counter() - t0:.1f} s",
+                  file=sys.stderr)
+            for reader in readers:
+                r = run_reader(reader, path, args.repeat)
+                rows.append((fmt, reader, r, path.stat().st_size))
+                print(f"  {reader}: {r['events'] / r['seconds'] / 1e6:.1f} M ev/s, "
+                      f"{r['peak_mb']:.0f} MB", file=sys.stderr)
+            path.unlink()
+        for fmt in [f for f in args.big_formats.split(",") if f] if args.big else []:
+            path = work / f"big{EXT[fmt]}"
+            t0 = time.perf_counter()
+            n = write_tiled(path, args.big)
+            print(f"wrote {n:,} events as {fmt} in {time.perf_counter() - t0:.1f} s",
+                  file=sys.stderr)
+            rows.append((fmt, "ours", run_reader("ours", path, 1), path.stat().st_size))
+            path.unlink()
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+    print(f"Machine: {machine()}.  \nLibraries: {versions()}.  \n"
+          f"Whole run: {time.perf_counter() - t_bench:.0f} s.\n")
+    print("| format | reader | events | file MB | s | M events/s | peak RSS MB | "
+          "RSS growth MB |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|")
+    for fmt, reader, r, size in rows:
+        print(f"| {fmt} | {reader} | {r['events']:,} | {size / 1e6:.0f} | {r['seconds']:.2f} | "
+              f"{r['events'] / r['seconds'] / 1e6:.1f} | {r['peak_mb']:.0f} | "
+              f"{r['peak_mb'] - r['base_mb']:.0f} |")
+
+
+if __name__ == "__main__":
+    main()
