@@ -111,6 +111,18 @@ def test_resume_from_last_checkpoint(trained):
     assert torch.load(resumed, map_location="cpu", weights_only=True)["epoch"] == 2
 
 
+def test_last_checkpoint_follows_every_epoch(trained, tmp_path):
+    """With lr 0 val/loss never improves after epoch 0: best.ckpt stays at epoch 0, but
+    last.ckpt must still hold the latest epoch, or a resumed run would repeat epochs."""
+    _, frames = trained
+    proc = run_cli("fit", "--config", CONFIG, "--data.frames", frames, *FAST, "--model.lr", "0",
+                   "--trainer.max_epochs", "3", "--checkpoint.dirpath", tmp_path / "ck", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    epoch = {name: torch.load(tmp_path / "ck" / f"{name}.ckpt", map_location="cpu",
+                              weights_only=True)["epoch"] for name in ("best", "last")}
+    assert epoch == {"best": 0, "last": 2}
+
+
 def test_ddp_two_processes_on_cpu(tmp_path):
     frames = tmp_path / "toy.h5"
     write_toy_frames(frames, n_frames=32, classes=("cup", "pen"))

@@ -55,6 +55,7 @@ def _build_cli_class():
     from pytorch_lightning.cli import LightningArgumentParser, LightningCLI
 
     from evgrasp.data import GraspDataModule, check_classes
+    from evgrasp.training.callbacks import GraspCheckpoint
     from evgrasp.data.dataset import merged_classes, open_metas
     from evgrasp.training import GraspModule
 
@@ -74,7 +75,7 @@ def _build_cli_class():
                                   "enable_model_summary": not quiet, "log_every_n_steps": 10})
 
         def add_arguments_to_parser(self, parser: LightningArgumentParser) -> None:
-            parser.add_lightning_class_args(ModelCheckpoint, "checkpoint")
+            parser.add_lightning_class_args(GraspCheckpoint, "checkpoint")
             parser.set_defaults({"checkpoint.monitor": "val/loss", "checkpoint.mode": "min",
                                  "checkpoint.save_last": True, "checkpoint.filename": "best",
                                  "checkpoint.auto_insert_metric_name": False})
