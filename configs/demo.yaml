@@ -1,12 +1,15 @@
-# A small, fast setting for a 2-core CPU without GPU (the demo): CSA-AIncepNet at 96 x 96,
-# a few epochs, larger batches. Stack it on the paper's config:
+# The demo's setting for a 2-core CPU without GPU: CSA-AIncepNet (Table I) at 96 x 96 with the
+# paper's batch 16 and Adam 1e-3, bf16 autocast and channels-last (1.7x faster than fp32 here:
+# BENCHMARKS.md), 15 epochs with a cosine decay of the learning rate (a short budget instead of
+# the paper's 100 constant-rate epochs), and an 8-minute cap on training so that `make demo`
+# stays within 15 minutes. Stack it on the paper's config:
 #   evgrasp fit --config configs/egrasp.yaml --config configs/demo.yaml --data.frames FRAMES.h5
-# Throughput figures behind these choices: docs/bench_train.md.
 trainer:
-  max_epochs: 12
-  precision: 32-true        # bf16-mixed: see docs/bench_train.md before switching
+  max_epochs: 15
+  max_time: "00:00:08:00"
+  precision: bf16-mixed
   default_root_dir: runs/demo
-  log_every_n_steps: 5
+  log_every_n_steps: 10
   logger:
     - class_path: pytorch_lightning.loggers.CSVLogger
       init_args: {save_dir: runs, name: demo}
@@ -14,8 +17,14 @@ trainer:
       init_args: {save_dir: runs, name: demo}
 model:
   input_size: [96, 96]
-  channels_last: false
+  channels_last: true
+optimizer:
+  class_path: torch.optim.Adam
+  init_args: {lr: 0.001}
+lr_scheduler:
+  class_path: torch.optim.lr_scheduler.CosineAnnealingLR
+  init_args: {T_max: 15}
 data:
-  batch_size: 32
+  batch_size: 16
   num_workers: 1
   augment: false

@@ -1,14 +1,14 @@
-# The demo's transfer step: small and fast on a 2-core CPU, like configs/demo.yaml (96 x 96,
-# batch 32). Stack it on the transfer config; the source is the demo's source-stage checkpoint:
+# The demo's transfer step: small and fast on a 2-core CPU, like configs/demo.yaml (96 x 96, bf16,
+# batch 16). Stack it on the transfer config; the source is the demo's source-stage checkpoint:
 #   evgrasp fit --stage transfer --config configs/transfer.yaml --config configs/demo_transfer.yaml \
 #       --transfer.source runs/demo/version_0/checkpoints/best.ckpt --data.frames NEURO.h5
 #   evgrasp test --ckpt_path runs/demo/transfer/checkpoints/best.ckpt --data.frames NEURO.h5 \
 #       --metrics_json runs/demo/transfer/metrics.json
 # Only the heads train (no backward pass through the frozen shared layers), so an epoch costs
-# less than a source-stage epoch (docs/bench_transfer.md).
+# less than a source-stage epoch (BENCHMARKS.md).
 trainer:
   max_epochs: 6
-  precision: 32-true
+  precision: bf16-mixed
   default_root_dir: runs/demo/transfer
   log_every_n_steps: 5
   logger:
@@ -18,9 +18,9 @@ trainer:
       init_args: {save_dir: runs/demo, name: transfer}
 model:
   input_size: [96, 96]      # must be the demo source's (configs/demo.yaml)
-  channels_last: false
+  channels_last: true
 data:
-  batch_size: 32
+  batch_size: 16
   num_workers: 1
   augment: false
 checkpoint:

@@ -1,0 +1,115 @@
+"""The demo (`make demo`): synthesise -> encode -> train -> test -> report, on 2 CPU cores.
+
+Every step runs the real ``evgrasp`` command. Each step's output is complete or absent, so an
+interrupted demo picks up where it stopped when run again (training resumes from ``last.ckpt``).
+Outputs: ``runs/demo/metrics.json`` (the logged ``test/...`` keys), ``runs/demo/report.md`` with
+the Table VIII layout, ``runs/demo/curves.png``, ``runs/demo/predictions.png`` and, after the short
+transfer step, ``runs/demo/transfer/metrics.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tools"))
+
+from demo_report import write_report  # noqa: E402
+
+EVGRASP = str(Path(sys.executable).with_name("evgrasp"))
+
+
+def run(*args: str | Path) -> None:
+    """Run one evgrasp command, echoing it; stop the demo if it fails."""
+    cmd = [EVGRASP, *map(str, args)]
+    print("\n$ evgrasp " + " ".join(map(str, args)), flush=True)
+    t = time.perf_counter()
+    proc = subprocess.run(cmd, cwd=ROOT)
+    if proc.returncode != 0:
+        sys.exit(f"demo: `evgrasp {args[0]}` failed with status {proc.returncode}")
+    print(f"  ({time.perf_counter() - t:.0f} s)", flush=True)
+
+
+def fit(configs: list[str], frames: Path, ckpt_dir: Path, extra: list[str]) -> Path:
+    """Train unless a finished run is there; resume an interrupted one from last.ckpt."""
+    best, last, done = ckpt_dir / "best.ckpt", ckpt_dir / "last.ckpt", ckpt_dir / "fit.done"
+    if done.exists() and best.exists():
+        print(f"\n(training done before: {best})")
+        return best
+    args = ["fit", *[a for c in configs for a in ("--config", c)], "--data.frames", str(frames),
+            "--checkpoint.dirpath", str(ckpt_dir), *extra]
+    if last.exists():
+        args += ["--ckpt_path", str(last)]
+    run(*args)
+    done.write_text("ok\n")
+    return best
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", type=Path, default=ROOT / "runs" / "demo")
+    p.add_argument("--classes", type=int, default=10)
+    p.add_argument("--recordings-per-class", type=int, default=4)
+    p.add_argument("--seconds", type=float, default=2.0)
+    p.add_argument("--epochs", type=int, default=None, help="override configs/demo.yaml")
+    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
+    p.add_argument("--no-transfer", action="store_true", help="skip the short transfer step")
+    a = p.parse_args()
+    t_start = time.perf_counter()
+    out: Path = a.out.resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    synth, frames = out / "synth", out / "frames.h5"
+
+    run("synth", synth, "--classes", a.classes, "--recordings-per-class", a.recordings_per_class,
+        "--seconds", a.seconds, "--seed", 0, "--domain", "egrasp", "--jobs", a.jobs)
+    if not frames.exists():
+        run("encode", synth, frames, "--jobs", a.jobs)
+    configs = ["configs/egrasp.yaml", "configs/demo.yaml"]
+    extra = ["--trainer.default_root_dir", str(out), "--quiet"]
+    if a.epochs:
+        extra += ["--trainer.max_epochs", str(a.epochs)]
+    best = fit(configs, frames, out / "checkpoints", extra)
+    metrics = out / "metrics.json"
+    run("test", *[x for c in configs for x in ("--config", c)], "--data.frames", frames,
+        "--ckpt_path", best, "--metrics_json", metrics, "--trainer.logger", "false",
+        "--trainer.default_root_dir", out, "--quiet")
+
+    transfer_metrics = None
+    if not a.no_transfer and (ROOT / "configs" / "demo_transfer.yaml").exists():
+        transfer_metrics = transfer_step(out, best, a)
+
+    wall = time.perf_counter() - t_start
+    report = write_report(out, frames, best, json.loads(metrics.read_text()), wall,
+                          transfer_metrics)
+    print(f"\ndemo finished in {wall / 60:.1f} min")
+    print(f"metrics: {metrics}")
+    print(f"report:  {report}")
+    return 0
+
+
+def transfer_step(out: Path, source_ckpt: Path, a: argparse.Namespace) -> dict:
+    """A short transfer: the egrasp model's shared layers, frozen, fine-tuned on the neuro domain."""
+    tdir = out / "transfer"
+    synth, frames = tdir / "synth", tdir / "frames.h5"
+    run("synth", synth, "--classes", 5, "--recordings-per-class", 3, "--seconds", 1.0,
+        "--seed", 1, "--domain", "neuro", "--jobs", a.jobs)
+    if not frames.exists():
+        run("encode", synth, frames, "--jobs", a.jobs)
+    configs = ["configs/transfer.yaml", "configs/demo_transfer.yaml"]
+    extra = ["--trainer.default_root_dir", str(tdir), "--quiet", "--stage", "transfer",
+             "--transfer.source", str(source_ckpt)]
+    best = fit(configs, frames, tdir / "checkpoints", extra)
+    metrics = tdir / "metrics.json"
+    run("test", "--data.frames", frames, "--ckpt_path", best, "--metrics_json", metrics,
+        "--trainer.logger", "false", "--trainer.default_root_dir", tdir, "--quiet")
+    return json.loads(metrics.read_text())
+
+
+if __name__ == "__main__":
+    sys.exit(main())
