@@ -170,7 +170,7 @@ def test_fuzz_npy(tmp_path, n, body):
 @FUZZ
 @given(cut=st.integers(14, 60_000), body=st.binary(max_size=2000))
 def test_fuzz_aedat4_truncated_or_garbage_after_the_header(tmp_path, davis346_aedat4, cut, body):
-    # dv-processing hangs on some corrupt LZ4 payloads (see docs/readme_io.md), so the fuzzing
+    # dv-processing hangs on some corrupt LZ4 payloads (see README.md, "Event files"), so the fuzzing
     # here covers truncations and random packet areas after a valid header, not payload flips
     data = davis346_aedat4.read_bytes()
     _fuzz(tmp_path / "f.aedat4", data[:cut])

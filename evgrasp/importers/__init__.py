@@ -1,6 +1,6 @@
 """Importers for the released datasets: E-Grasp and Neuro-Grasp frames and grasp labels.
 
-Both turn a release folder into a frames file (REFERENCE s.4); see docs/readme_import.md for
+Both turn a release folder into a frames file (REFERENCE s.4); see the README, "Importing" for
 the layouts they expect.
 """
 

@@ -1,6 +1,6 @@
 """Importer for the E-Grasp release (Li et al. 2020): 91 objects, frames of 20 ms windows.
 
-Expected layout (see docs/readme_import.md)::
+Expected layout (see the README, "Importing")::
 
     DIR/
       classes.txt                  optional: one class name per line, fixes the class order

@@ -1,6 +1,6 @@
 """Importer for the Neuro-Grasp release (Cao et al. 2022): DAVIS346 event frames, several grasps.
 
-Expected layout (see docs/readme_import.md)::
+Expected layout (see the README, "Importing")::
 
     DIR/
       classes.txt              optional: one class name per line, fixes the class order

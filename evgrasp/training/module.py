@@ -51,7 +51,7 @@ class GraspModule(pl.LightningModule):
 
     ``num_classes``, ``class_names``, ``in_channels``, ``sensor_size`` and ``encoder`` come from
     the frames file (the CLI links them from the data module). ``channels_last`` keeps the
-    convolutions in NHWC memory layout (faster on some CPUs; see docs/bench_train.md).
+    convolutions in NHWC memory layout (faster on some CPUs; see BENCHMARKS.md).
     """
 
     def __init__(self, model: str = "csa_aincepnet", num_classes: int = 1,
