@@ -29,15 +29,9 @@ DATA_TO_MODEL = ("num_classes", "class_names", "in_channels", "sensor_size", "en
 
 def read_checkpoint_hparams(path: str | Path) -> dict[str, Any]:
     """The hyperparameters stored in a GraspModule checkpoint (FormatError if it is not one)."""
-    import torch
+    from evgrasp.checkpoint_io import load_weights_only
 
-    path = Path(path)
-    if not path.is_file():
-        raise EvgraspError(f"{path}: no such checkpoint")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises many types for a file that is not a checkpoint
-        raise FormatError(path, f"not a readable checkpoint ({type(exc).__name__})") from None
+    ckpt = load_weights_only(path)
     hp = ckpt.get("hyper_parameters") if isinstance(ckpt, dict) else None
     if not isinstance(hp, dict) or "class_names" not in hp or "model" not in hp:
         raise FormatError(path, "not an evgrasp GraspModule checkpoint (no hyperparameters)")
@@ -55,9 +49,9 @@ def _build_cli_class():
     from pytorch_lightning.cli import LightningArgumentParser, LightningCLI
 
     from evgrasp.data import GraspDataModule, check_classes
-    from evgrasp.training.callbacks import GraspCheckpoint
     from evgrasp.data.dataset import merged_classes, open_metas
     from evgrasp.training import GraspModule
+    from evgrasp.training.callbacks import GraspCheckpoint
 
     class EvgraspCLI(LightningCLI):
         """The ``source`` stage: train/validate/test one model on frames files."""

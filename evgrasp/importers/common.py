@@ -347,7 +347,7 @@ def write_release(release: Release, out: str | os.PathLike, opts: ImportOptions)
     given); every rectangle's centre must lie inside the frame. Returns a summary.
     """
     if not release.entries:
-        raise FormatError(release.root, "no frames found (see the README, "Importing", for the layout)")
+        raise FormatError(release.root, "no frames found (see the README section 'Importing' for the layout)")
     folders = release.channels is not None
     first_entry = release.entries[0]
     first = load_frame(first_entry, folders, opts.grayscale)

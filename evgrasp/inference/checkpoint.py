@@ -9,16 +9,14 @@ the weights are loaded into it strictly, so a checkpoint can never choose what c
 from __future__ import annotations
 
 import os
-import pickle
-import re
 import warnings
-import zipfile
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch import nn
 
+from evgrasp.checkpoint_io import load_weights_only
 from evgrasp.errors import EvgraspError
 from evgrasp.inference.spec import InferenceWarning, ModelSpec
 
@@ -29,21 +27,7 @@ STATE_KEY = "state_dict"
 def read_checkpoint(path: str | os.PathLike) -> tuple[ModelSpec, dict[str, torch.Tensor]]:
     """The model spec and raw state dict of a checkpoint; any problem is one-line EvgraspError."""
     path = Path(path)
-    if not path.is_file():
-        raise EvgraspError(f"{path}: no such checkpoint")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as exc:
-        found = re.search(r"GLOBAL (\S+) was not an allowed global", str(exc))
-        if found or "Unsupported global" in str(exc):
-            what = f" ({found.group(1)})" if found else ""
-            raise EvgraspError(f"{path}: refused: the checkpoint holds a Python object{what} "
-                               "other than tensors and plain values; loading it could run "
-                               "code") from None
-        raise EvgraspError(f"{path}: not a readable PyTorch checkpoint (corrupt or truncated)") from None
-    except (RuntimeError, EOFError, OSError, ValueError, zipfile.BadZipFile, KeyError,
-            AttributeError, TypeError, IndexError):
-        raise EvgraspError(f"{path}: not a readable PyTorch checkpoint (corrupt or truncated)") from None
+    ckpt = load_weights_only(path)
     if not isinstance(ckpt, dict) or STATE_KEY not in ckpt:
         raise EvgraspError(f"{path}: not a Lightning checkpoint (no '{STATE_KEY}')")
     hparams = ckpt.get(HPARAMS_KEY)

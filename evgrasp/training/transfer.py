@@ -22,6 +22,7 @@ import torch
 from pytorch_lightning.callbacks import BaseFinetuning
 from torch import nn
 
+from evgrasp.checkpoint_io import load_weights_only
 from evgrasp.errors import EvgraspError, FormatError
 from evgrasp.training.module import GraspModule
 
@@ -59,12 +60,7 @@ def read_source_state(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[s
     ``weights_only=True``, so a file holding arbitrary Python objects is refused.
     """
     path = Path(path)
-    if not path.is_file():
-        raise EvgraspError(f"{path}: no such source checkpoint (--transfer.source)")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises many types for a file that is not a checkpoint
-        raise FormatError(path, f"not a readable checkpoint ({type(exc).__name__})") from None
+    ckpt = load_weights_only(path, "source checkpoint (--transfer.source)")
     if not isinstance(ckpt, dict):
         raise FormatError(path, "not a checkpoint (no state_dict)")
     state = ckpt.get("state_dict", ckpt)
