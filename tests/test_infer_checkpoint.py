@@ -88,7 +88,7 @@ def test_foreign_or_corrupt_checkpoints_are_one_clean_error(infer_data, tmp_path
         ckpt["hyper_parameters"]["num_classes"] = 5
         ckpt["hyper_parameters"]["class_names"] = list("abcde")
         torch.save(ckpt, path)
-    expect = {"truncated": "not a readable PyTorch checkpoint", "text": "not a readable",
+    expect = {"truncated": "not a readable checkpoint", "text": "not a readable",
               "plain_state_dict": "not a Lightning checkpoint", "unknown_model": "unknown model",
               "wrong_weights": "has shape", "missing": "no such checkpoint"}[case]
     with pytest.raises(EvgraspError, match=expect) as err:
@@ -100,4 +100,4 @@ def test_cli_reports_a_corrupt_checkpoint_in_one_line(infer_data, tmp_path):
     bad = _corrupt(infer_data["ckpt"], tmp_path / "bad.ckpt")
     assert zipfile.is_zipfile(infer_data["ckpt"]) and not zipfile.is_zipfile(bad)
     proc = run_cli("predict", bad, infer_data["frames"])
-    assert_clean_error(proc, "bad.ckpt", "not a readable PyTorch checkpoint")
+    assert_clean_error(proc, "bad.ckpt", "not a readable checkpoint")

@@ -88,7 +88,7 @@ def test_check_source_before_building(tmp_path):
 def test_source_must_be_weights_only(tmp_path):
     evil = tmp_path / "pickled.ckpt"
     torch.save({"state_dict": {"w": torch.zeros(1)}, "obj": Path("x")}, evil)
-    with pytest.raises(FormatError, match="not a readable checkpoint"):
+    with pytest.raises(FormatError, match="refused: the checkpoint holds a Python object"):
         transfer_weights(GraspModule(num_classes=2, input_size=SMALL), evil)
     with pytest.raises(EvgraspError, match="no such source checkpoint"):
         transfer_weights(GraspModule(num_classes=2, input_size=SMALL), tmp_path / "none.ckpt")

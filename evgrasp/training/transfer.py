@@ -60,7 +60,9 @@ def read_source_state(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[s
     ``weights_only=True``, so a file holding arbitrary Python objects is refused.
     """
     path = Path(path)
-    ckpt = load_weights_only(path, "source checkpoint (--transfer.source)")
+    if not path.is_file():
+        raise EvgraspError(f"{path}: no such source checkpoint (--transfer.source)")
+    ckpt = load_weights_only(path)
     if not isinstance(ckpt, dict):
         raise FormatError(path, "not a checkpoint (no state_dict)")
     state = ckpt.get("state_dict", ckpt)
