@@ -117,3 +117,22 @@ def write_labels_csv(path: str | os.PathLike, t_us: np.ndarray, class_names: lis
         w.writerow(HEADER)
         for t, name, r in zip(t_us, class_names, rects, strict=True):
             w.writerow([int(t), name, *(f"{v:.2f}" for v in r.reshape(-1))])
+
+
+def read_classes_txt(path: str | os.PathLike) -> list[str]:
+    """Class names of a ``classes.txt``, one per line (blank lines skipped, a UTF-8 BOM allowed);
+    a repeated name is a :class:`FormatError` naming the line."""
+    path = Path(path)
+    try:
+        lines = path.read_text(encoding="utf-8-sig").splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise FormatError(path, f"cannot read class names: {exc}") from None
+    names: list[str] = []
+    for n, line in enumerate(lines, start=1):
+        name = line.strip()
+        if not name:
+            continue
+        if name in names:
+            raise FormatError(path, f"line {n}: class {name!r} listed twice")
+        names.append(name)
+    return names

@@ -19,7 +19,7 @@ from evgrasp.encode.config import EncoderConfig
 from evgrasp.encode.stream import StreamEncoder
 from evgrasp.errors import EvgraspError, FormatError
 from evgrasp.framesfile import FramesWriter
-from evgrasp.labels import DEFAULT_TOLERANCE_US, GraspLabels, read_labels_csv
+from evgrasp.labels import DEFAULT_TOLERANCE_US, GraspLabels, read_classes_txt, read_labels_csv
 from evgrasp.utils import atomic_output
 
 #: extensions of the recordings taken from a directory INPUT
@@ -63,24 +63,6 @@ def list_recordings(directory: str | os.PathLike) -> list[Path]:
         raise EvgraspError(f"{directory}: no recordings ({', '.join(RECORDING_EXTENSIONS)}) in "
                            "this directory")
     return found
-
-
-def read_classes_txt(path: str | os.PathLike) -> list[str]:
-    """Class names, one per line (blank lines skipped); a repeated name is an error."""
-    path = Path(path)
-    try:
-        lines = path.read_text(encoding="utf-8").splitlines()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise FormatError(path, f"cannot read class names: {exc}") from None
-    names: list[str] = []
-    for n, line in enumerate(lines, start=1):
-        name = line.strip()
-        if not name:
-            continue
-        if name in names:
-            raise FormatError(path, f"line {n}: class {name!r} listed twice")
-        names.append(name)
-    return names
 
 
 def _plan(input_path: Path, labels: str | os.PathLike | None | Literal["auto"]

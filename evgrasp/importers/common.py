@@ -32,6 +32,7 @@ from tqdm import tqdm
 from evgrasp.errors import EvgraspError, FormatError
 from evgrasp.framesfile import FramesWriter
 from evgrasp.importers.rects import GraspFile, check_inside, parse_grasp_file
+from evgrasp.labels import read_classes_txt
 from evgrasp.utils import atomic_output, stderr_is_terminal
 
 IMAGE_SUFFIXES = frozenset({".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm"})
@@ -216,23 +217,10 @@ def describe_channels(channels: list[str] | None) -> str:
     return "image files" if channels is None else "channel folders " + ", ".join(channels)
 
 
-def read_classes_txt(root: Path) -> list[str] | None:
+def fixed_class_order(root: Path) -> list[str] | None:
     """Class order fixed by ``root/classes.txt`` (one name per line), or None without one."""
     path = root / "classes.txt"
-    if not path.is_file():
-        return None
-    try:
-        lines = path.read_text(encoding="utf-8-sig").splitlines()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise FormatError(path, f"cannot read class list ({exc})") from None
-    names: list[str] = []
-    for n, line in enumerate(lines, start=1):
-        name = line.strip()
-        if name and name in names:
-            raise FormatError(path, f"line {n}: class {name!r} listed twice")
-        if name:
-            names.append(name)
-    return names
+    return read_classes_txt(path) if path.is_file() else None
 
 
 def class_list(entries: list[FrameEntry], fixed: list[str] | None, root: Path) -> list[str]:

@@ -34,10 +34,10 @@ from evgrasp.importers.common import (
     channel_folders,
     class_list,
     describe_channels,
+    fixed_class_order,
     list_files,
     natural_key,
     pair_frames,
-    read_classes_txt,
     scan_frame_folder,
     subdirs,
     write_release,
@@ -138,7 +138,7 @@ def scan_egrasp(root: str | os.PathLike, opts: ImportOptions) -> Release:
         for e in pair_frames(frames, notes, rec, opts):
             e.class_name = class_name
             entries.append(e)
-    classes = class_list(entries, read_classes_txt(root), root)
+    classes = class_list(entries, fixed_class_order(root), root)
     return Release(root, "egrasp", entries, sources, classes, channels,
                    default_window_us=EGRASP_WINDOW_US)
 

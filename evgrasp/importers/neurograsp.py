@@ -31,10 +31,10 @@ from evgrasp.importers.common import (
     Release,
     class_list,
     describe_channels,
+    fixed_class_order,
     frame_key,
     list_files,
     pair_frames,
-    read_classes_txt,
     scan_frame_folder,
     subdirs,
     write_release,
@@ -139,7 +139,7 @@ def scan_neurograsp(root: str | os.PathLike, opts: ImportOptions, images: str | 
                                   "object folders, list it in frame_classes.csv or use "
                                   "'label x1 y1 x2 y2' lines")
             entries.append(e)
-    classes = class_list(entries, read_classes_txt(root), root)
+    classes = class_list(entries, fixed_class_order(root), root)
     return Release(root, "neurograsp", entries, sources, classes, channels)
 
 
