@@ -180,10 +180,10 @@ def run_lightning(argv: list[str]) -> int:
     stage = stage or "source"
     if stage not in STAGES:
         raise EvgraspError(f"unknown --stage {stage!r} (choose from {', '.join(STAGES)})")
-    if quiet:
-        logging.getLogger("pytorch_lightning").setLevel(logging.WARNING)
-        logging.getLogger("lightning.pytorch").setLevel(logging.WARNING)
     cli_class = STAGES[stage]()
+    if quiet:  # after the import above: importing pytorch_lightning resets its logger to INFO
+        for name in ("pytorch_lightning", "lightning.pytorch", "lightning_fabric"):
+            logging.getLogger(name).setLevel(logging.WARNING)
     # DDP re-launches the command line in sys.argv for every further process: it must be this one
     saved_argv = sys.argv
     sys.argv = [saved_argv[0] if saved_argv else "evgrasp", *argv]
