@@ -87,6 +87,17 @@ def test_corrupt_compressed_aedat4_packet(tmp_path, davis346_aedat4):
         read_all(path)
 
 
+@pytest.mark.parametrize("ext", [".aedat", ".aedat3"])
+def test_bad_sensor_size_header_line(tmp_path, ext):
+    path = tmp_path / f"rec{ext}"
+    write_recording(path, small_events(), (346, 260), "cam")
+    data = path.read_bytes()
+    assert b"evgrasp-sensor-size: 346x260" in data
+    path.write_bytes(data.replace(b"evgrasp-sensor-size: 346x260", b"evgrasp-sensor-size: 346by26"))
+    with pytest.raises(FormatError, match=r"bad evgrasp-sensor-size header line '346by26'"):
+        open_recording(path)
+
+
 def test_coordinates_outside_the_sensor_name_the_byte(tmp_path):
     path = tmp_path / "o.aedat"
     events = struct.pack(">II", (1 << 22) | (1 << 12), 1) + struct.pack(">II", 400 << 12, 2)

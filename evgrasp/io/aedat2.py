@@ -19,7 +19,7 @@ import numpy as np
 from evgrasp.errors import EvgraspError, FormatError
 from evgrasp.events import Events
 from evgrasp.io._kernels import decode_davis_aedat2
-from evgrasp.io.base import Recording, sensor_from_name
+from evgrasp.io.base import Recording, parse_size_line, sensor_from_name
 
 MAGIC = b"#!AER-DAT2.0"
 _RAW = np.dtype([("a", ">u4"), ("t", ">u4")])
@@ -71,10 +71,7 @@ class Aedat2Recording(Recording):
         chip = _header_value(lines, "AEChip")
         size_line = _header_value(lines, "evgrasp-sensor-size")
         if size_line:
-            match = re.fullmatch(r"(\d+)x(\d+)", size_line)
-            if not match:
-                raise FormatError(path, f"bad evgrasp-sensor-size header line {size_line!r}")
-            size = (int(match[1]), int(match[2]))
+            size = parse_size_line(path, size_line)
         elif chip is None:
             raise FormatError(path, "AEDAT 2.0 header has no '# AEChip:' line, so the sensor "
                                     "and its address layout are unknown")

@@ -20,7 +20,7 @@ import numpy as np
 from evgrasp.errors import EvgraspError, FormatError
 from evgrasp.events import Events
 from evgrasp.io._kernels import decode_polarity_aedat3
-from evgrasp.io.base import Rebatcher, Recording, sensor_from_name
+from evgrasp.io.base import Rebatcher, Recording, parse_size_line, sensor_from_name
 
 MAGIC = b"#!AER-DAT3.1"
 END_HEADER = b"#!END-HEADER"
@@ -66,10 +66,7 @@ class Aedat3Recording(Recording):
         camera = fields.get("evgrasp-camera") or (sources[0] if sources else "")
         size = None
         if "evgrasp-sensor-size" in fields:
-            match = re.fullmatch(r"(\d+)x(\d+)", fields["evgrasp-sensor-size"])
-            if not match:
-                raise FormatError(path, "bad evgrasp-sensor-size header line")
-            size = (int(match[1]), int(match[2]))
+            size = parse_size_line(path, fields["evgrasp-sensor-size"])
         else:
             size = next((s for s in map(sensor_from_name, sources) if s), None)
         if size is None:

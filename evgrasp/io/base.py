@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import warnings
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -32,6 +33,14 @@ def sensor_from_name(name: str) -> tuple[int, int] | None:
         if key in lower:
             return size
     return None
+
+
+def parse_size_line(path: str | os.PathLike, value: str) -> tuple[int, int]:
+    """The (width, height) of our ``evgrasp-sensor-size: WxH`` header line (AEDAT 2.0 and 3.1)."""
+    match = re.fullmatch(r"(\d+)x(\d+)", value.strip())
+    if not match:
+        raise FormatError(path, f"bad evgrasp-sensor-size header line {value!r}")
+    return int(match[1]), int(match[2])
 
 
 def new_stats() -> dict[str, int]:
