@@ -27,10 +27,8 @@ PAPER_ROWS = {
 
 
 def _metric(metrics: dict, key: str) -> float:
-    for k in (f"test/{key}", f"test/{key.replace('0.30', '0.3').replace('0.40', '0.4')}"):
-        if metrics.get(k) is not None:
-            return float(metrics[k])
-    return math.nan
+    value = metrics.get(f"test/{key}")
+    return math.nan if value is None else float(value)
 
 
 def table(rows: dict[str, dict]) -> str:
