@@ -3,10 +3,13 @@
 Tiles the real DAVIS346 recording to >= 20 M events, writes it as AEDAT 2.0, 3.1, 4.0 and
 .npy, and reads each file in a fresh subprocess per reader, reporting M events/s and peak
 memory (``ru_maxrss``). Then writes a 100 M event file per streaming format and shows that our
-readers' peak memory does not grow with the file. Prints one Markdown table; files are made in
-a temporary folder and deleted afterwards.
+readers' peak memory does not grow with the file. The writer section writes the same tiled
+events as AEDAT 4.0 with our encoder and with dv-processing's MonoCameraWriter (fed one
+``EventStore.push_back`` per event, its Python API's only way in). Prints Markdown tables;
+files are made in a temporary folder and deleted afterwards.
 
     .venv/bin/python tools/bench_io.py [--events 20000000] [--big 100000000]
+    .venv/bin/python tools/bench_io.py --sections writers   # the AEDAT 4.0 writers only
 """
 
 from __future__ import annotations
@@ -121,6 +124,62 @@ def write_tiled(path: Path, n_events: int) -> int:
     return write_recording(path, chunks(), base.sensor_size, base.camera)
 
 
+def tiles(n_events: int):
+    """The real recording as chunks, repeated (each copy shifted in time) to >= n_events."""
+    import numpy as np
+
+    from evgrasp.events import Events
+    from evgrasp.io import read_events
+
+    base = read_events(SOURCE)
+    span = int(base.t[-1] - base.t[0]) + 1
+    return [Events(base.t + np.int64(k) * span, base.x, base.y, base.p, base.sensor_size,
+                   base.camera) for k in range(-(-n_events // len(base)))]
+
+
+def write_dv_push_back(path: Path, chunks, sensor_size: tuple[int, int], camera: str) -> int:
+    """The peer: dv-processing's MonoCameraWriter, one push_back per event (evgrasp's AEDAT 4.0
+    writer before it had its own encoder)."""
+    import dv_processing as dv
+
+    config = dv.io.MonoCameraWriter.EventOnlyConfig(camera, sensor_size)
+    writer = dv.io.MonoCameraWriter(str(path), config)
+    total = 0
+    for chunk in chunks:
+        store = dv.EventStore()
+        push = store.push_back
+        for event in zip(chunk.t.tolist(), chunk.x.tolist(), chunk.y.tolist(),
+                         (chunk.p != 0).tolist(), strict=True):
+            push(event)
+        writer.writeEvents(store)
+        total += len(chunk)
+    del writer  # the destructor flushes its writer thread and closes the file
+    return total
+
+
+def bench_writers(work: Path, n_events: int, repeat: int) -> list[tuple]:
+    """(writer, events, file bytes, wall s, CPU s) for ours and dv-processing, best of repeat."""
+    from evgrasp.io.aedat4 import write_aedat4
+
+    chunks = tiles(n_events)
+    size, camera = chunks[0].sensor_size, chunks[0].camera
+    rows = []
+    for name, write in (("ours (evgrasp.io.aedat4)", write_aedat4),
+                        ("dv-processing MonoCameraWriter, push_back", write_dv_push_back)):
+        best = None
+        for _ in range(repeat):
+            path = work / "written.aedat4"
+            w0, c0 = time.perf_counter(), time.process_time()
+            n = write(path, chunks, size, camera)
+            wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+            if best is None or wall < best[3]:
+                best = (name, n, path.stat().st_size, wall, cpu)
+            path.unlink()
+        rows.append(best)
+        print(f"  {name}: {best[1] / best[3] / 1e6:.1f} M ev/s", file=sys.stderr)
+    return rows
+
+
 def machine() -> str:
     model = "unknown CPU"
     with open("/proc/cpuinfo") as f:
@@ -146,26 +205,32 @@ def main() -> None:
     parser.add_argument("--big", type=int, default=100_000_000,
                         help="events of the memory-flatness file (0: skip)")
     parser.add_argument("--big-formats", default="aedat2,aedat3,npy",
-                        help="formats of the big file (aedat4 writes at only ~3 M ev/s)")
+                        help="formats of the big file")
     parser.add_argument("--repeat", type=int, default=2)
     parser.add_argument("--workdir", type=Path, default=None)
+    parser.add_argument("--sections", default="readers,writers",
+                        help="comma-separated: readers, writers")
     parser.add_argument("--measure", nargs=2, metavar=("READER", "PATH"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.measure:
         print(json.dumps(measure(*args.measure)))
         return
 
+    sections = set(args.sections.split(","))
     work = Path(tempfile.mkdtemp(prefix="evgrasp_bench_", dir=args.workdir))
-    rows = []
+    rows, writer_rows = [], []
     t_bench = time.perf_counter()
     try:
         print(f"machine: {machine()}\nlibraries: {versions()}\n", file=sys.stderr)
-        for fmt in READERS:  # ours on a copy of the real recording: the memory floor
+        if "writers" in sections:
+            writer_rows = bench_writers(work, args.events, args.repeat)
+        # ours on a copy of the real recording: the memory floor
+        for fmt in READERS if "readers" in sections else []:
             path = work / f"real{EXT[fmt]}"
             write_tiled(path, 1)
             rows.append((fmt, "ours", run_reader("ours", path, 1), path.stat().st_size))
             path.unlink()
-        for fmt, readers in READERS.items():
+        for fmt, readers in READERS.items() if "readers" in sections else []:
             path = work / f"tiled{EXT[fmt]}"
             t0 = time.perf_counter()
             n = write_tiled(path, args.events)
@@ -177,7 +242,8 @@ def main() -> None:
                 print(f"  {reader}: {r['events'] / r['seconds'] / 1e6:.1f} M ev/s, "
                       f"{r['peak_mb']:.0f} MB", file=sys.stderr)
             path.unlink()
-        for fmt in [f for f in args.big_formats.split(",") if f] if args.big else []:
+        big = [f for f in args.big_formats.split(",") if f] if args.big else []
+        for fmt in big if "readers" in sections else []:
             path = work / f"big{EXT[fmt]}"
             t0 = time.perf_counter()
             n = write_tiled(path, args.big)
@@ -190,6 +256,15 @@ def main() -> None:
 
     print(f"Machine: {machine()}.  \nLibraries: {versions()}.  \n"
           f"Whole run: {time.perf_counter() - t_bench:.0f} s.\n")
+    if writer_rows:
+        print("| AEDAT 4.0 writer | events | file MB | wall s | CPU s | M events/s |")
+        print("|---|---:|---:|---:|---:|---:|")
+        for name, n, size, wall, cpu in writer_rows:
+            print(f"| {name} | {n:,} | {size / 1e6:.0f} | {wall:.2f} | {cpu:.2f} | "
+                  f"{n / wall / 1e6:.1f} |")
+        print()
+    if not rows:
+        return
     print("| format | reader | events | file MB | s | M events/s | peak RSS MB | "
           "RSS growth MB |")
     print("|---|---|---:|---:|---:|---:|---:|---:|")
