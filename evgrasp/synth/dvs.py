@@ -36,14 +36,15 @@ class DvsParams:
 
 
 @nb.njit(cache=True, nogil=True)
-def _step_kernel(raw0, raw1, lp, mem, lo, hi, last_t, th_on, th_off, alpha, n_sub, t0, dt,
-                 refr, out_t, out_x, out_y, out_p, n):
+def _step_kernel(raw0, raw1, lp, mem, lo, hi, last_t, th_on, th_off, alpha, n_sub, q_b, q_0, q_1,
+                 t0, dt, refr, out_t, out_x, out_y, out_p, n):
     """Events of one frame step; returns the new event count ``n`` of the out buffers.
 
     The raw log intensity goes linearly from ``raw0`` to ``raw1``. With ``alpha < 1`` the
     photoreceptor output ``lp`` is a first-order low-pass of it, integrated over ``n_sub``
     sub-steps and linear within each; with ``alpha == 1`` it is the raw signal itself and ``lp``
-    is not used. ``lo``/``hi`` cache ``mem - th_off`` / ``mem + th_on``. At most
+    is not used; ``q_b, q_0, q_1`` are the filter's closed form over the whole step (see
+    :func:`_lowpass_step`). ``lo``/``hi`` cache ``mem - th_off`` / ``mem + th_on``. At most
     ``dt / refr + 1`` events per pixel are written.
     """
     height, width = raw1.shape
@@ -60,15 +61,14 @@ def _step_kernel(raw0, raw1, lp, mem, lo, hi, last_t, th_on, th_off, alpha, n_su
                 b = r0
             else:
                 r0 = np.float64(raw0[y, x])
-                dr = (np.float64(raw1[y, x]) - r0) / n_sub
+                r1 = np.float64(raw1[y, x])
                 b = np.float64(lp[y, x])
                 low, high = lo[y, x], hi[y, x]
-                if low < r0 < high and low < raw1[y, x] < high and low < b < high:
+                if low < r0 < high and low < r1 < high and low < b < high:
                     # the filter output is a running convex mix of values inside the band
-                    for j in range(n_sub):
-                        b += alpha * (r0 + dr * (j + 1) - b)
-                    lp[y, x] = b
+                    lp[y, x] = q_b * b + q_0 * r0 + q_1 * r1
                     continue
+                dr = (r1 - r0) / n_sub
             m = mem[y, x]
             on = np.float64(th_on[y, x])
             off = np.float64(th_off[y, x])
@@ -109,6 +109,17 @@ def _step_kernel(raw0, raw1, lp, mem, lo, hi, last_t, th_on, th_off, alpha, n_su
                 hi[y, x] = m + on
                 last_t[y, x] = lt
     return n
+
+
+def _lowpass_step(alpha: float, n_sub: int) -> tuple[float, float, float]:
+    """``(q_b, q_0, q_1)`` with ``b_n = q_b b_0 + q_0 r_0 + q_1 r_1`` after the ``n_sub``
+    sub-steps ``b_{j+1} = b_j + alpha (r_0 + (r_1 - r_0) (j + 1) / n_sub - b_j)`` of the
+    kernel: the quiet pixels' filter update in one expression instead of a loop."""
+    q = 1.0 - alpha
+    ramp = 0.0  # the weight of (r_1 - r_0) / n_sub
+    for j in range(n_sub):
+        ramp = q * ramp + alpha * (j + 1)
+    return q ** n_sub, 1.0 - q ** n_sub - ramp / n_sub, ramp / n_sub
 
 
 @nb.njit(cache=True, nogil=True)
@@ -198,8 +209,8 @@ class DvsSimulator:
         n_sub = 1 if tau <= 0 else max(int(np.ceil(dt / LOWPASS_SUBSTEP_US)), 1)
         alpha = 1.0 if tau <= 0 else 1.0 - np.exp(-dt / n_sub / tau)
         self._n = _step_kernel(self.raw, frame, self.lp, self.mem, self.lo, self.hi,
-                               self.last_t, self.th_on,
-                               self.th_off, alpha, n_sub, self.t_us, dt,
+                               self.last_t, self.th_on, self.th_off, alpha, n_sub,
+                               *_lowpass_step(alpha, n_sub), self.t_us, dt,
                                self.params.refractory_us, self._buf_t, self._buf_x, self._buf_y,
                                self._buf_p, self._n)
         self.raw = frame  # kept, not copied: the caller renders the next frame elsewhere
