@@ -139,3 +139,25 @@ def test_bad_files(tmp_path):
     write_toy_frames(good, n_frames=3)
     with pytest.raises(FormatError, match="channels"):
         GraspDataModule([str(good), str(other)])
+
+
+@pytest.mark.parametrize("augment", [False, True])
+def test_memory_cache_serves_the_same_items(toy, augment):
+    """``cache=True`` gives exactly the items read from HDF5, and no HDF5 handle per item."""
+    kw = dict(input_size=(24, 32), num_workers=0, augment=augment, seed=2)
+    plain = GraspDataModule([str(toy)], **kw)
+    cached = GraspDataModule([str(toy)], cache=True, **kw)
+    for name in ("train", "val", "test"):
+        a, b = plain.dataset(name), cached.dataset(name)
+        assert b.images is not None and b.images.shape == (len(a), 24, 32, 3)
+        for i in range(len(a)):
+            if augment:  # random per item: compare the un-augmented frame
+                assert np.array_equal(a.read_frame(i), b.read_frame(i))
+            else:
+                x, y = a[i], b[i]
+                assert torch.equal(x["image"], y["image"]) and torch.equal(x["boxes"], y["boxes"])
+        assert not b._handles  # every item came from memory
+    # the cache survives setup() (fit, then test) and is not read twice
+    images = cached.dataset("test").images
+    cached.setup("test")
+    assert cached.dataset("test").images is images

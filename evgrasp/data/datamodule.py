@@ -13,6 +13,7 @@ from evgrasp.data.dataset import (
     FrameLabels,
     FramesDataset,
     encoder_attrs,
+    load_images,
     load_labels,
     merged_classes,
     open_metas,
@@ -71,12 +72,17 @@ class GraspDataModule(pl.LightningDataModule):
     After construction it knows what the model needs (linked into the module by the CLI):
     ``class_names``, ``num_classes``, ``in_channels``, ``sensor_size`` (W, H) and ``encoder``
     (the first file's encoder attributes). Boxes are normalised by each file's sensor size.
+
+    ``cache=True`` reads each split's frames once, resized, into memory (N x H x W x C bytes,
+    e.g. 110 MB for 4,000 frames at 96 x 96) and serves every epoch from there: no HDF5
+    decompression or resize per item, so ``num_workers=0`` is enough and the cores stay with
+    training.
     """
 
     def __init__(self, frames: list[str] | str, input_size: tuple[int, int] = (224, 224),
                  split: Split = "image", val_fraction: float = 0.15, test_fraction: float = 0.15,
                  seed: int = 0, batch_size: int = 16, num_workers: int = 2, augment: bool = False,
-                 flip_p: float = 0.5, max_shift: float = 0.1):
+                 flip_p: float = 0.5, max_shift: float = 0.1, cache: bool = False):
         super().__init__()
         self.frames = [str(p) for p in ([frames] if isinstance(frames, str) else frames)]
         self.input_size = (int(input_size[0]), int(input_size[1]))
@@ -93,15 +99,24 @@ class GraspDataModule(pl.LightningDataModule):
         self.encoder: dict[str, Any] = encoder_attrs(self.metas[0])
         self.labels = load_labels(self.metas, self.class_names)
         self.splits = split_indices(self.labels, split, self.val_fraction, self.test_fraction, self.seed)
+        self.cache = bool(cache)
         self.datasets: dict[str, FramesDataset] = {}
+        self._images: dict[tuple[str, tuple[int, int]], Any] = {}
 
     def dataset(self, name: str) -> FramesDataset:
         """The ``train``, ``val`` or ``test`` dataset (built on first use)."""
         if name not in self.datasets:
+            labels = self.labels.subset(self.splits[name])
+            images = None
+            if self.cache:
+                key = (name, self.input_size)
+                if key not in self._images:
+                    self._images[key] = load_images(self.frames, labels, self.input_size)
+                images = self._images[key]
             self.datasets[name] = FramesDataset(
-                self.frames, self.labels.subset(self.splits[name]), self.input_size,
+                self.frames, labels, self.input_size,
                 augment=self.augment and name == "train", flip_p=self.flip_p,
-                max_shift=self.max_shift, seed=self.seed)
+                max_shift=self.max_shift, seed=self.seed, images=images)
         return self.datasets[name]
 
     def setup(self, stage: str | None = None) -> None:

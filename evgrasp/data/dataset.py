@@ -117,11 +117,15 @@ class FramesDataset(Dataset):
     NaN-padded, "n_boxes": int64}``; a fixed K for the whole dataset lets the default collate
     batch them. With ``augment`` a random horizontal flip (probability ``flip_p``) and a shift of
     up to ``max_shift`` of the size (zero fill) are applied to image and boxes alike.
+
+    ``images`` (optional, from :func:`load_images`) holds every frame already resized, uint8
+    (n, H, W, C) in the order of ``labels``: items are then served from memory, no HDF5 read or
+    resize per item.
     """
 
     def __init__(self, paths: Sequence[str | os.PathLike], labels: FrameLabels,
                  input_size: Sequence[int], augment: bool = False, flip_p: float = 0.5,
-                 max_shift: float = 0.1, seed: int = 0):
+                 max_shift: float = 0.1, seed: int = 0, images: np.ndarray | None = None):
         self.paths = [str(Path(p)) for p in paths]
         self.labels = labels
         self.input_size = (int(input_size[0]), int(input_size[1]))
@@ -131,6 +135,11 @@ class FramesDataset(Dataset):
         self.seed = int(seed)
         self._handles: dict[int, h5py.File] = {}
         self._pid: int | None = None
+        if images is not None and (len(images) != len(labels)
+                                   or images.shape[1:3] != self.input_size):
+            raise ValueError(f"images of shape {images.shape} do not match {len(labels)} frames "
+                             f"at {self.input_size}")
+        self.images = images
 
     def __len__(self) -> int:
         return len(self.labels)
@@ -148,8 +157,16 @@ class FramesDataset(Dataset):
             f = self._handles[file_index] = h5py.File(self.paths[file_index], "r")
         return f["frames"]
 
+    def close(self) -> None:
+        """Close this process's HDF5 handles (they reopen on the next read)."""
+        for f in self._handles.values():
+            f.close()
+        self._handles = {}
+
     def read_frame(self, i: int) -> np.ndarray:
         """Frame i resized to the input size: uint8 (H, W, C)."""
+        if self.images is not None:
+            return self.images[i]
         frame = self._frames(int(self.labels.file[i]))[int(self.labels.frame[i])]
         img = np.ascontiguousarray(frame.transpose(1, 2, 0))
         h, w = self.input_size
@@ -187,6 +204,23 @@ class FramesDataset(Dataset):
             boxes = boxes + np.array([dx / w, dy / h, dx / w, dy / h], np.float32)
             boxes = np.clip(boxes, 0.0, 1.0)  # NaN padding stays NaN
         return img, boxes.astype(np.float32)
+
+
+def load_images(paths: Sequence[str | os.PathLike], labels: FrameLabels,
+                input_size: Sequence[int]) -> np.ndarray:
+    """Every labelled frame resized to ``input_size``: uint8 (n, H, W, C), read in file order.
+
+    What :class:`FramesDataset` reads per item, done once: for a dataset that fits in memory
+    (n x H x W x C bytes) this takes HDF5 decompression and resizing out of every epoch.
+    """
+    reader = FramesDataset(paths, labels, input_size)
+    h, w = reader.input_size
+    first = reader.read_frame(0) if len(labels) else np.zeros((h, w, 1), np.uint8)
+    out = np.empty((len(labels), h, w, first.shape[2]), np.uint8)
+    for i in np.lexsort((labels.frame, labels.file)):  # sequential reads of each file
+        out[i] = reader.read_frame(int(i))
+    reader.close()
+    return out
 
 
 def open_metas(paths: Sequence[str | os.PathLike]) -> list[FramesMeta]:
