@@ -73,12 +73,16 @@ def preprocess(frames: np.ndarray, input_size: tuple[int, int]) -> np.ndarray:
     if (h, w) == (out_h, out_w):
         return frames.astype(np.float32) / np.float32(255.0)
     interp = cv2.INTER_AREA if h > out_h or w > out_w else cv2.INTER_LINEAR
-    out = np.empty((n, c, out_h, out_w), np.uint8)
+    # channel by channel: no transposes, and OpenCV's result is the same as for the (H, W, C)
+    # image training resizes (tests/test_infer_predict.py checks it)
+    out = np.empty((n, c, out_h, out_w), np.float32)
+    resized = np.empty((out_h, out_w), np.uint8)
+    scale = np.float32(255.0)
     for i in range(n):
-        img = np.ascontiguousarray(frames[i].transpose(1, 2, 0), np.uint8)
-        resized = cv2.resize(img, (out_w, out_h), interpolation=interp)
-        out[i] = resized.reshape(out_h, out_w, c).transpose(2, 0, 1)
-    return out.astype(np.float32) / np.float32(255.0)
+        for ch in range(c):
+            cv2.resize(frames[i, ch], (out_w, out_h), dst=resized, interpolation=interp)
+            np.divide(resized, scale, out=out[i, ch], dtype=np.float32)
+    return out
 
 
 def box_iou(box: np.ndarray, truth: np.ndarray) -> float:
