@@ -20,7 +20,7 @@ model:
   channels_last: true
 optimizer:
   class_path: torch.optim.Adam
-  init_args: {lr: 0.001}
+  init_args: {lr: 0.001, fused: true}  # one fused pass per step (BENCHMARKS.md)
 lr_scheduler:
   class_path: torch.optim.lr_scheduler.CosineAnnealingLR
   init_args: {T_max: 15}

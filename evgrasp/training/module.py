@@ -46,6 +46,12 @@ class SplitMetrics(nn.Module):
         return out
 
 
+def adam(params, lr: float) -> torch.optim.Adam:
+    """Adam with the fused kernel: one pass over all parameters instead of ~10 small ops per
+    tensor (on a 2-core CPU the default per-tensor loop took a fifth of each training step)."""
+    return torch.optim.Adam(params, lr=lr, fused=True)
+
+
 class GraspModule(pl.LightningModule):
     """Multi-task training: ``lambda_cls`` x cross-entropy + ``lambda_box`` x box MSE, Adam.
 
@@ -129,4 +135,4 @@ class GraspModule(pl.LightningModule):
         self._log_epoch("test")
 
     def configure_optimizers(self) -> torch.optim.Optimizer:
-        return torch.optim.Adam(self.parameters(), lr=self.hparams.lr)
+        return adam(self.parameters(), self.hparams.lr)

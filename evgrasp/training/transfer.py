@@ -24,7 +24,7 @@ from torch import nn
 
 from evgrasp.checkpoint_io import load_weights_only
 from evgrasp.errors import EvgraspError, FormatError
-from evgrasp.training.module import GraspModule
+from evgrasp.training.module import GraspModule, adam
 
 SHARED = "net.backbone."
 
@@ -239,7 +239,7 @@ class TransferGraspModule(GraspModule):
         trainable = [p for p in self.parameters() if p.requires_grad]
         if not trainable:
             raise EvgraspError("nothing to train: every parameter is frozen")
-        return torch.optim.Adam(trainable, lr=self.hparams.lr)
+        return adam(trainable, self.hparams.lr)
 
 
 def build_transfer_cli(base: type) -> type:
