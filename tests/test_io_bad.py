@@ -64,18 +64,33 @@ def test_truncated_mid_event_keeps_the_intact_events(tmp_path, ext, cut):
     assert got.equals(ev[:-1]) and rec.stats["dropped_bytes"] > 0
 
 
-def test_truncated_aedat4_is_an_error(tmp_path, davis346_aedat4):
+def test_aedat4_cut_inside_its_header_is_an_error(tmp_path, davis346_aedat4):
     data = davis346_aedat4.read_bytes()
-    for n in (20, 3000, len(data) // 2):
+    for n in (16, 20, 3000):  # the IOHeader of this file ends at byte 3126
         path = tmp_path / f"t{n}.aedat4"
         path.write_bytes(data[:n])
-        with pytest.raises(FormatError, match="AEDAT 4.0"):
+        with pytest.raises(FormatError, match="AEDAT 4.0 .*header") as info:
             read_all(path)
+        assert info.value.offset is not None
+
+
+def test_aedat4_truncated_tail_keeps_the_whole_packets(tmp_path, davis346_aedat4):
+    # (the cut points and the packets they land in: tests/test_io_aedat4_reader.py)
+    full = read_events(davis346_aedat4)
+    data = davis346_aedat4.read_bytes()
+    path = tmp_path / "t.aedat4"
+    path.write_bytes(data[:len(data) // 2])
+    rec = open_recording(path)
+    with pytest.warns(RecoveryWarning, match="ends inside a packet"):
+        got = Events.concat(rec.chunks(max_events=10_000))
+    assert 0 < len(got) < len(full) and got.equals(full[:len(got)])
+    assert rec.stats["dropped_bytes"] > 0
 
 
 def test_corrupt_compressed_aedat4_packet(tmp_path, davis346_aedat4):
-    # an event-only file written by dv-processing; 400 flipped bytes inside an LZ4 event packet
-    # decode to garbage events, which the coordinate check turns into our error
+    # 400 flipped bytes inside an LZ4 event packet of our writer's file: the LZ4 frame or the
+    # EventPacket inside it is damaged, or (if both still parse) the garbage events fall
+    # outside the sensor; each is our error at the packet's byte
     source = tmp_path / "s.aedat4"
     write_recording(source, read_events(davis346_aedat4), (346, 260), "DAVIS346_00000104")
     data = bytearray(source.read_bytes())
@@ -83,8 +98,9 @@ def test_corrupt_compressed_aedat4_packet(tmp_path, davis346_aedat4):
         data[i] ^= 0x5A
     path = tmp_path / "c.aedat4"
     path.write_bytes(bytes(data))
-    with pytest.raises(FormatError, match="outside the 346x260 sensor"):
+    with pytest.raises(FormatError, match="corrupt LZ4|EventPacket|outside the 346x260") as info:
         read_all(path)
+    assert info.value.offset is not None and 846 <= info.value.offset < 300_000
 
 
 @pytest.mark.parametrize("ext", [".aedat", ".aedat3"])
@@ -181,8 +197,19 @@ def test_fuzz_npy(tmp_path, n, body):
 @FUZZ
 @given(cut=st.integers(14, 60_000), body=st.binary(max_size=2000))
 def test_fuzz_aedat4_truncated_or_garbage_after_the_header(tmp_path, davis346_aedat4, cut, body):
-    # dv-processing hangs on some corrupt LZ4 payloads (see README.md, "Event files"), so the fuzzing
-    # here covers truncations and random packet areas after a valid header, not payload flips
     data = davis346_aedat4.read_bytes()
     _fuzz(tmp_path / "f.aedat4", data[:cut])
     _fuzz(tmp_path / "g.aedat4", b"#!AER-DAT4.0\r\n" + body)
+    _fuzz(tmp_path / "h.aedat4", data[:3126] + body)  # a valid IOHeader, then garbage
+
+
+@pytest.mark.timeout(120)
+@FUZZ
+@given(flips=st.lists(st.tuples(st.integers(3126, 90_000), st.integers(1, 255)), min_size=1,
+                      max_size=4))
+def test_fuzz_aedat4_flipped_payload_bytes(tmp_path, davis346_aedat4, flips):
+    # flipped bytes in the first packets (dv-processing 2.0.4 loops forever on some of these)
+    data = bytearray(davis346_aedat4.read_bytes()[:160_000])
+    for at, mask in flips:
+        data[at] ^= mask
+    _fuzz(tmp_path / "p.aedat4", bytes(data))

@@ -10,6 +10,10 @@ files are made in a temporary folder and deleted afterwards.
 
     .venv/bin/python tools/bench_io.py [--events 20000000] [--big 100000000]
     .venv/bin/python tools/bench_io.py --sections writers   # the AEDAT 4.0 writers only
+    .venv/bin/python tools/bench_io.py --sections readers --formats aedat4 --big 0 [--cpus 0]
+
+``--cpus 0`` runs every reader under ``taskset -c 0`` (one core; our AEDAT 4.0 reader then
+uses one thread, since it sizes its pool by the usable cores).
 """
 
 from __future__ import annotations
@@ -61,7 +65,7 @@ def measure(reader: str, path: str) -> dict:
     import numpy as np
 
     base = _rss_mb()
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     if reader == "ours":
         rec = open_recording(path)
         n = sum(len(chunk) for chunk in rec.chunks())
@@ -87,17 +91,19 @@ def measure(reader: str, path: str) -> dict:
     else:
         raise SystemExit(f"unknown reader {reader}")
     seconds = time.perf_counter() - start
-    return {"events": n, "seconds": seconds, "peak_mb": _rss_mb(), "base_mb": base}
+    return {"events": n, "seconds": seconds, "cpu_s": time.process_time() - cpu,
+            "peak_mb": _rss_mb(), "base_mb": base}
 
 
-def run_reader(reader: str, path: Path, repeat: int) -> dict:
+def run_reader(reader: str, path: Path, repeat: int, cpus: str = "") -> dict:
     """Best of ``repeat`` fresh subprocesses (the file is in the page cache for all)."""
     best = None
     for _ in range(repeat):
         with open(path, "rb") as f:
             while f.read(1 << 24):
                 pass
-        proc = subprocess.run([sys.executable, __file__, "--measure", reader, str(path)],
+        pin = ["taskset", "-c", cpus] if cpus else []
+        proc = subprocess.run([*pin, sys.executable, __file__, "--measure", reader, str(path)],
                               capture_output=True, text=True, check=True)
         result = json.loads(proc.stdout.strip().splitlines()[-1])
         if best is None or result["seconds"] < best["seconds"]:
@@ -210,6 +216,10 @@ def main() -> None:
     parser.add_argument("--workdir", type=Path, default=None)
     parser.add_argument("--sections", default="readers,writers",
                         help="comma-separated: readers, writers")
+    parser.add_argument("--formats", default=",".join(READERS),
+                        help="comma-separated formats of the reader section")
+    parser.add_argument("--cpus", default="",
+                        help="run each reader under taskset -c CPUS (e.g. 0: one core)")
     parser.add_argument("--measure", nargs=2, metavar=("READER", "PATH"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.measure:
@@ -225,19 +235,22 @@ def main() -> None:
         if "writers" in sections:
             writer_rows = bench_writers(work, args.events, args.repeat)
         # ours on a copy of the real recording: the memory floor
-        for fmt in READERS if "readers" in sections else []:
+        formats = [f for f in args.formats.split(",") if f] if "readers" in sections else []
+        for fmt in formats:
             path = work / f"real{EXT[fmt]}"
             write_tiled(path, 1)
-            rows.append((fmt, "ours", run_reader("ours", path, 1), path.stat().st_size))
+            rows.append((fmt, "ours", run_reader("ours", path, 1, args.cpus),
+                         path.stat().st_size))
             path.unlink()
-        for fmt, readers in READERS.items() if "readers" in sections else []:
+        for fmt in formats:
+            readers = READERS[fmt]
             path = work / f"tiled{EXT[fmt]}"
             t0 = time.perf_counter()
             n = write_tiled(path, args.events)
             print(f"wrote {n:,} events as {fmt} in {time.perf_counter() - t0:.1f} s",
                   file=sys.stderr)
             for reader in readers:
-                r = run_reader(reader, path, args.repeat)
+                r = run_reader(reader, path, args.repeat, args.cpus)
                 rows.append((fmt, reader, r, path.stat().st_size))
                 print(f"  {reader}: {r['events'] / r['seconds'] / 1e6:.1f} M ev/s, "
                       f"{r['peak_mb']:.0f} MB", file=sys.stderr)
@@ -249,13 +262,16 @@ def main() -> None:
             n = write_tiled(path, args.big)
             print(f"wrote {n:,} events as {fmt} in {time.perf_counter() - t0:.1f} s",
                   file=sys.stderr)
-            rows.append((fmt, "ours", run_reader("ours", path, 1), path.stat().st_size))
+            rows.append((fmt, "ours", run_reader("ours", path, 1, args.cpus),
+                         path.stat().st_size))
             path.unlink()
     finally:
         shutil.rmtree(work, ignore_errors=True)
 
+    pinned = f"every reader run under `taskset -c {args.cpus}`" if args.cpus else "no pinning"
     print(f"Machine: {machine()}.  \nLibraries: {versions()}.  \n"
-          f"Whole run: {time.perf_counter() - t_bench:.0f} s.\n")
+          f"Whole run: {time.perf_counter() - t_bench:.0f} s, {pinned}, load average "
+          f"{os.getloadavg()[0]:.1f} at the end.\n")
     if writer_rows:
         print("| AEDAT 4.0 writer | events | file MB | wall s | CPU s | M events/s |")
         print("|---|---:|---:|---:|---:|---:|")
@@ -265,13 +281,13 @@ def main() -> None:
         print()
     if not rows:
         return
-    print("| format | reader | events | file MB | s | M events/s | peak RSS MB | "
+    print("| format | reader | events | file MB | s | CPU s | M events/s | peak RSS MB | "
           "RSS growth MB |")
-    print("|---|---|---:|---:|---:|---:|---:|---:|")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
     for fmt, reader, r, size in rows:
         print(f"| {fmt} | {reader} | {r['events']:,} | {size / 1e6:.0f} | {r['seconds']:.2f} | "
-              f"{r['events'] / r['seconds'] / 1e6:.1f} | {r['peak_mb']:.0f} | "
-              f"{r['peak_mb'] - r['base_mb']:.0f} |")
+              f"{r['cpu_s']:.2f} | {r['events'] / r['seconds'] / 1e6:.1f} | "
+              f"{r['peak_mb']:.0f} | {r['peak_mb'] - r['base_mb']:.0f} |")
 
 
 if __name__ == "__main__":

@@ -117,3 +117,39 @@ def decode_polarity_aedat3(words, counts, overflows, out_t, out_x, out_y, out_p,
                 n_invalid += 1
             e += 1
     return k, n_invalid
+
+
+@nb.njit(cache=True, nogil=True)
+def decode_events_aedat4(words, width, height, last_t, has_last, out_t, out_x, out_y, out_p, at):
+    """Copy DV Event structs into ``out_*[at:]`` and check them in the same pass; returns the
+    counters of :func:`check_block` for the copied events.
+
+    ``words`` is the structs' memory as int64, two words per event (little-endian host): the
+    timestamp, then x (bits 0-15), y (16-31) and the polarity bool (32-39). Reading whole
+    words is faster than four strided field views. Polarity is 1 for any nonzero byte.
+    """
+    bad = -1
+    n_back = 0
+    worst = 0
+    worst_i = -1
+    n = len(words) // 2
+    prev = last_t if has_last else (words[0] if n else 0)
+    for i in range(n):
+        ti = words[2 * i]
+        rest = words[2 * i + 1]
+        xi = np.int16(rest & 0xFFFF)
+        yi = np.int16((rest >> 16) & 0xFFFF)
+        if bad < 0 and (xi < 0 or xi >= width or yi < 0 or yi >= height):
+            bad = i
+        step = ti - prev
+        if step < 0:
+            n_back += 1
+            if -step > worst:
+                worst = -step
+                worst_i = i
+        prev = ti
+        out_t[at + i] = ti
+        out_x[at + i] = xi
+        out_y[at + i] = yi
+        out_p[at + i] = 1 if (rest >> 32) & 0xFF else 0
+    return bad, n_back, worst, worst_i, prev
