@@ -37,18 +37,24 @@ def run(*args: str | Path) -> None:
 
 
 def fit(configs: list[str], frames: Path, ckpt_dir: Path, extra: list[str]) -> Path:
-    """Train unless a finished run is there; resume an interrupted one from last.ckpt."""
-    best, last, done = ckpt_dir / "best.ckpt", ckpt_dir / "last.ckpt", ckpt_dir / "fit.done"
-    if done.exists() and best.exists():
-        print(f"\n(training done before: {best})")
-        return best
+    """Train unless a finished run is there; resume an interrupted one from last.ckpt.
+
+    Returns the last epoch's checkpoint: with the cosine schedule the weights at its end are the
+    trained model (the lowest val/loss comes earlier, when the growing confidence of the
+    classifier starts to raise the cross-entropy while box IoU still improves); best.ckpt
+    (lowest val/loss, the paper's rule) is kept beside it.
+    """
+    last, done = ckpt_dir / "last.ckpt", ckpt_dir / "fit.done"
+    if done.exists() and last.exists():
+        print(f"\n(training done before: {last})")
+        return last
     args = ["fit", *[a for c in configs for a in ("--config", c)], "--data.frames", str(frames),
             "--checkpoint.dirpath", str(ckpt_dir), *extra]
     if last.exists():
         args += ["--ckpt_path", str(last)]
     run(*args)
     done.write_text("ok\n")
-    return best
+    return last
 
 
 def main() -> int:
@@ -74,18 +80,18 @@ def main() -> int:
     extra = ["--trainer.default_root_dir", str(out), "--quiet"]
     if a.epochs:
         extra += ["--trainer.max_epochs", str(a.epochs)]
-    best = fit(configs, frames, out / "checkpoints", extra)
+    model = fit(configs, frames, out / "checkpoints", extra)
     metrics = out / "metrics.json"
     run("test", *[x for c in configs for x in ("--config", c)], "--data.frames", frames,
-        "--ckpt_path", best, "--metrics_json", metrics, "--trainer.logger", "false",
+        "--ckpt_path", model, "--metrics_json", metrics, "--trainer.logger", "false",
         "--trainer.default_root_dir", out, "--quiet")
 
     transfer_metrics = None
     if not a.no_transfer and (ROOT / "configs" / "demo_transfer.yaml").exists():
-        transfer_metrics = transfer_step(out, best, a)
+        transfer_metrics = transfer_step(out, model, a)
 
     wall = time.perf_counter() - t_start
-    report = write_report(out, frames, best, json.loads(metrics.read_text()), wall,
+    report = write_report(out, frames, model, json.loads(metrics.read_text()), wall,
                           transfer_metrics)
     print(f"\ndemo finished in {wall / 60:.1f} min")
     print(f"metrics: {metrics}")
@@ -104,9 +110,9 @@ def transfer_step(out: Path, source_ckpt: Path, a: argparse.Namespace) -> dict:
     configs = ["configs/transfer.yaml", "configs/demo_transfer.yaml"]
     extra = ["--trainer.default_root_dir", str(tdir), "--quiet", "--stage", "transfer",
              "--transfer.source", str(source_ckpt)]
-    best = fit(configs, frames, tdir / "checkpoints", extra)
+    model = fit(configs, frames, tdir / "checkpoints", extra)
     metrics = tdir / "metrics.json"
-    run("test", "--data.frames", frames, "--ckpt_path", best, "--metrics_json", metrics,
+    run("test", "--data.frames", frames, "--ckpt_path", model, "--metrics_json", metrics,
         "--trainer.logger", "false", "--trainer.default_root_dir", tdir, "--quiet")
     return json.loads(metrics.read_text())
 
