@@ -1,12 +1,14 @@
 # The demo's setting for a 2-core CPU without GPU: CSA-AIncepNet (Table I) at 96 x 96 with the
-# paper's batch 16 and Adam 1e-3, bf16 autocast and channels-last (1.7x faster than fp32 here:
-# BENCHMARKS.md), 15 epochs with a cosine decay of the learning rate (a short budget instead of
-# the paper's 100 constant-rate epochs), and an 8-minute cap on training so that `make demo`
-# stays within 15 minutes. Stack it on the paper's config:
+# paper's batch 16 and Adam 1e-3 (fused), bf16 autocast and channels-last (1.7x faster than fp32
+# here: BENCHMARKS.md), the frames cached in memory (no loader workers competing for the two
+# cores), 26 epochs with a cosine decay of the learning rate (a short budget instead of the
+# paper's 100 constant-rate epochs; the box IoU still grows until the end of the schedule), and
+# a 9.5-minute cap on training so that `make demo` stays within 15 minutes. Stack it on the
+# paper's config:
 #   evgrasp fit --config configs/egrasp.yaml --config configs/demo.yaml --data.frames FRAMES.h5
 trainer:
-  max_epochs: 15
-  max_time: "00:00:08:00"
+  max_epochs: 26
+  max_time: "00:00:09:30"
   precision: bf16-mixed
   default_root_dir: runs/demo
   log_every_n_steps: 10
@@ -23,8 +25,9 @@ optimizer:
   init_args: {lr: 0.001, fused: true}  # one fused pass per step (BENCHMARKS.md)
 lr_scheduler:
   class_path: torch.optim.lr_scheduler.CosineAnnealingLR
-  init_args: {T_max: 15}
+  init_args: {T_max: 26}
 data:
   batch_size: 16
-  num_workers: 1
+  num_workers: 0
+  cache: true
   augment: false

@@ -21,7 +21,8 @@ model:
   channels_last: true
 data:
   batch_size: 16
-  num_workers: 1
+  num_workers: 0
+  cache: true
   augment: false
 checkpoint:
   dirpath: runs/demo/transfer/checkpoints

@@ -93,3 +93,27 @@ def test_export_refuses_existing_output_and_onnx_input(exported, infer_data, tmp
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "already an ONNX model" in err
     assert not (tmp_path / "again.onnx").exists()
+
+
+def test_int8_dense_export_agrees_within_its_tolerance(infer_data, tmp_path):
+    """--int8-dense: dense weights stored as int8, everything else as in the fp32 export."""
+    from evgrasp.inference.onnx_export import INT8_TOLERANCE, QUANTIZATION_KEY
+
+    out = tmp_path / "model_int8.onnx"
+    proc = run_cli("export", infer_data["ckpt"], out, "--int8-dense", check=True)
+    assert f"tolerance {INT8_TOLERANCE:g}" in proc.stderr
+    model = onnx.load(str(out))
+    meta = {p.key: p.value for p in model.metadata_props}
+    assert meta[QUANTIZATION_KEY] == "int8-dense" and meta["model"] == "csa_aincepnet"
+    ops = {n.op_type for n in model.graph.node}
+    assert "Gemm" not in ops and ops & {"MatMulInteger", "DynamicQuantizeLinear"}
+    assert "Conv" in ops  # the convolutions stay fp32
+    int8 = [t for t in model.graph.initializer if t.data_type == onnx.TensorProto.INT8]
+    assert len(int8) >= 5  # the five dense layers of the two heads
+    with h5py.File(infer_data["frames"]) as f:
+        frames = f["frames"][:]
+    ref = Predictor.from_checkpoint(infer_data["ckpt"]).predict_frames(frames)
+    got = Predictor.from_checkpoint(out).predict_frames(frames)
+    np.testing.assert_allclose(got.prob, ref.prob, atol=INT8_TOLERANCE)
+    np.testing.assert_allclose(got.box / 346, ref.box / 346, atol=INT8_TOLERANCE)
+    assert np.mean(got.class_id == ref.class_id) >= 0.95

@@ -136,3 +136,19 @@ def test_ddp_two_processes_on_cpu(tmp_path):
     header = rows[0].split(",")
     assert "val/acc" in header and len(rows) >= 2
     assert not Path(tmp_path / "runs" / "egrasp" / "version_1").exists()  # rank 1 logs nothing
+
+
+def test_demo_config_trains_from_memory_with_fused_adam(trained, tmp_path):
+    """configs/demo.yaml stacked on the paper's config: cached frames, fused Adam, cosine lr."""
+    _, frames = trained
+    demo = ROOT / "configs" / "demo.yaml"
+    proc = run_cli("fit", "--config", CONFIG, "--config", demo, "--data.frames", frames,
+                   "--model.input_size", "[32, 32]", "--trainer.max_epochs", "1",
+                   "--trainer.limit_train_batches", "2", "--trainer.limit_val_batches", "1",
+                   "--trainer.precision", "32-true", "--checkpoint.dirpath", tmp_path / "ckpt",
+                   "--trainer.logger", "false", "--quiet", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    ckpt = torch.load(tmp_path / "ckpt" / "last.ckpt", map_location="cpu", weights_only=False)
+    group = ckpt["optimizer_states"][0]["param_groups"][0]
+    assert group["fused"] is True and group["lr"] < 1e-3  # one cosine step down from 1e-3
+    assert ckpt["lr_schedulers"][0]["T_max"] == 26

@@ -166,11 +166,15 @@ def main() -> int:
                              EncoderConfig().to_attrs())
             onnx_path = Path(tmp) / f"m{size[0]}.onnx"
             export_onnx(spec, net, onnx_path)
+            int8_path = Path(tmp) / f"m{size[0]}_int8.onnx"
+            export_onnx(spec, net, int8_path, int8_dense=True)
             paths = [("PyTorch eager fp32", TorchBackend(net), peak32),
                      ("PyTorch bf16 + channels-last",
                       TorchBackend(build_model("csa_aincepnet", NUM_CLASSES, 3, size).eval(),
                                    "bf16", channels_last=True), peak16),
-                     ("ONNX Runtime fp32", OnnxBackend(onnx_path, threads=args.threads), peak32)]
+                     ("ONNX Runtime fp32", OnnxBackend(onnx_path, threads=args.threads), peak32),
+                     ("ONNX Runtime fp32, int8 dense (`--int8-dense`)",
+                      OnnxBackend(int8_path, threads=args.threads), peak32)]
             for name, backend, peak in paths:
                 predictor = Predictor(spec, backend)
                 lat = latency(predictor, pieces, sensor, args.repeats)

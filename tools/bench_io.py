@@ -45,6 +45,16 @@ READERS = {
 
 
 def _rss_mb() -> float:
+    """Peak resident memory of this process image. VmHWM, not ru_maxrss: Linux carries
+    ru_maxrss over fork and exec, so a reader started by a parent holding the writer section's
+    events would inherit the parent's peak."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 

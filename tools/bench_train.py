@@ -59,11 +59,14 @@ def train_rate(size: int, batch: int, steps: int, bf16: bool, channels_last: boo
     return steps * batch / (time.perf_counter() - t0)
 
 
-def load_rate(path: Path, size: int, batch: int, n_batches: int) -> tuple[float, int]:
-    """Images/s delivered by the train loader with the data module's default workers."""
-    workers = inspect.signature(GraspDataModule).parameters["num_workers"].default
+def load_rate(path: Path, size: int, batch: int, n_batches: int,
+              cache: bool = False) -> tuple[float, int]:
+    """Images/s delivered by the train loader: the data module's default workers reading HDF5,
+    or (``cache``) frames held in memory with no workers, as configs/demo.yaml trains."""
+    workers = 0 if cache else inspect.signature(GraspDataModule).parameters["num_workers"].default
     dm = GraspDataModule([str(path)], input_size=(size, size), batch_size=batch, val_fraction=0.05,
-                         test_fraction=0.05)
+                         test_fraction=0.05, num_workers=workers, cache=cache)
+    dm.dataset("train")  # filling the cache is a one-off before training, not counted
     loader = dm.train_dataloader()
     it = iter(loader)
     next(it)  # worker start-up is not counted
@@ -91,7 +94,7 @@ def main() -> None:
           f"{torch.get_num_threads()} threads, batch {args.batch}\n")
     print("| input | precision | layout | train images/s |")
     print("|---|---|---|---|")
-    fp32 = {}
+    fp32, best = {}, {}
     for size in args.sizes:
         for bf16 in (False, True):
             for cl in (False, True):
@@ -99,19 +102,24 @@ def main() -> None:
                            for _ in range(args.repeat))
                 if not bf16 and not cl:
                     fp32[size] = rate
+                best[size] = max(best.get(size, 0.0), rate)
                 print(f"| {size}x{size} | {'bf16-mixed' if bf16 else 'fp32'} | "
                       f"{'channels-last' if cl else 'NCHW'} | {rate:.1f} |", flush=True)
-    print("\n| input | loader images/s (workers) | fp32 train images/s | ratio |")
-    print("|---|---|---|---|")
+    print("\n| input | loader | loader images/s | fp32 train images/s | ratio | fastest train "
+          "images/s | ratio |")
+    print("|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "frames.h5"
         write_toy_frames(path, n_frames=512, classes=[f"obj{i}" for i in range(10)],
                          sensor_size=(346, 260), n_unlabelled=0)
         for size in args.sizes:
-            rate, workers = max(load_rate(path, size, args.batch, n_batches=24)
-                                for _ in range(args.repeat))
-            print(f"| {size}x{size} | {rate:.0f} ({workers}) | {fp32[size]:.1f} | "
-                  f"{rate / fp32[size]:.1f}x |", flush=True)
+            for cache in (False, True):
+                rate, workers = max(load_rate(path, size, args.batch, n_batches=24, cache=cache)
+                                    for _ in range(args.repeat))
+                kind = "in memory (`cache`), 0 workers" if cache else f"HDF5, {workers} workers"
+                print(f"| {size}x{size} | {kind} | {rate:.0f} | {fp32[size]:.1f} | "
+                      f"{rate / fp32[size]:.1f}x | {best[size]:.1f} | {rate / best[size]:.1f}x |",
+                      flush=True)
 
 
 if __name__ == "__main__":

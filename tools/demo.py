@@ -79,7 +79,8 @@ def main() -> int:
     configs = ["configs/egrasp.yaml", "configs/demo.yaml"]
     extra = ["--trainer.default_root_dir", str(out), "--quiet"]
     if a.epochs:
-        extra += ["--trainer.max_epochs", str(a.epochs)]
+        extra += ["--trainer.max_epochs", str(a.epochs),
+                  "--lr_scheduler.init_args.T_max", str(a.epochs)]
     model = fit(configs, frames, out / "checkpoints", extra)
     metrics = out / "metrics.json"
     run("test", *[x for c in configs for x in ("--config", c)], "--data.frames", frames,

@@ -45,6 +45,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     e.add_argument("out", type=Path, metavar="OUT.onnx")
     e.add_argument("--opset", type=_positive, metavar="N", help="ONNX opset (default: exporter's)")
     e.add_argument("--no-verify", action="store_true", help="skip the ONNX Runtime comparison")
+    e.add_argument("--int8-dense", action="store_true",
+                   help="store the dense layers' weights as int8 (faster at batch 1, outputs "
+                        "within 0.02 of PyTorch instead of 1e-4)")
     e.add_argument("--force", action="store_true", help="overwrite OUT.onnx if it exists")
     e.add_argument("--quiet", action="store_true", help="no summary line, no warnings")
     e.set_defaults(func=cmd_export)
@@ -193,15 +196,16 @@ def cmd_export(args: argparse.Namespace) -> int:
     if args.out.exists() and not args.force:
         raise EvgraspError(f"{args.out}: already exists (use --force to overwrite)")
     from evgrasp.inference.checkpoint import load_checkpoint
-    from evgrasp.inference.onnx_export import TOLERANCE, export_onnx
+    from evgrasp.inference.onnx_export import INT8_TOLERANCE, TOLERANCE, export_onnx
 
     with _warnings_as_lines(args.quiet):
         spec, net = load_checkpoint(args.model)
         diffs = export_onnx(spec, net, args.out, force=args.force, opset=args.opset,
-                            verify=not args.no_verify)
+                            verify=not args.no_verify, int8_dense=args.int8_dense)
     if not args.quiet:
+        tolerance = INT8_TOLERANCE if args.int8_dense else TOLERANCE
         check = (f"; max |ONNX - PyTorch|: prob {diffs['prob']:.1e}, box {diffs['box']:.1e} "
-                 f"(tolerance {TOLERANCE:g})" if diffs else "")
+                 f"(tolerance {tolerance:g})" if diffs else "")
         print(f"wrote {args.out} ({spec.model}, {spec.num_classes} classes, input "
               f"{spec.input_size[0]}x{spec.input_size[1]}){check}", file=sys.stderr)
     return 0

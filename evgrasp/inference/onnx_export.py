@@ -26,6 +26,11 @@ INPUT_NAME = "frames"
 OUTPUT_NAMES = ("logits", "box")
 #: largest allowed |ONNX - PyTorch| on softmax probabilities and the normalised box (fp32)
 TOLERANCE = 1e-4
+#: the same with ``int8_dense`` (dense weights quantised to int8): probabilities within 0.02,
+#: the box within 0.01 of the image size (3.5 px of a DAVIS346)
+INT8_TOLERANCE = 2e-2
+#: metadata key naming the quantisation ("int8-dense"); absent for a plain fp32 export
+QUANTIZATION_KEY = "evgrasp_quantization"
 
 
 def _export_proto(net: nn.Module, example: torch.Tensor, opset: int | None):
@@ -53,11 +58,18 @@ def _export_proto(net: nn.Module, example: torch.Tensor, opset: int | None):
 
 
 def export_onnx(spec: ModelSpec, net: nn.Module, path: str | os.PathLike, force: bool = False,
-                opset: int | None = None, verify: bool = True) -> dict[str, float]:
+                opset: int | None = None, verify: bool = True,
+                int8_dense: bool = False) -> dict[str, float]:
     """Write ``net`` as ONNX to ``path`` (atomically) and check it against PyTorch.
 
     Returns the largest absolute differences found on a random batch (``prob``, ``box``);
-    a difference above :data:`TOLERANCE` is an error and nothing is written.
+    a difference above :data:`TOLERANCE` (:data:`INT8_TOLERANCE` with ``int8_dense``) is an
+    error and nothing is written.
+
+    ``int8_dense`` stores the weights of the dense layers as int8 (ONNX Runtime's dynamic
+    quantisation of Gemm/MatMul; the convolutions stay fp32). At batch 1 those layers are
+    memory-bound: at 224 x 224 the flatten feeds 94,080 features into them, 60 MB of fp32
+    weights read per frame, a quarter of the latency; int8 reads 15 MB.
     """
     try:
         import onnx
@@ -71,13 +83,46 @@ def export_onnx(spec: ModelSpec, net: nn.Module, path: str | os.PathLike, force:
         entry = proto.metadata_props.add()
         entry.key, entry.value = key, value
     proto.producer_name = "evgrasp"
+    tolerance = INT8_TOLERANCE if int8_dense else TOLERANCE
     with atomic_output(path, force=force) as tmp:
         onnx.save_model(proto, os.fspath(tmp))
+        if int8_dense:
+            quantize_dense(tmp)
         diffs = compare_with_torch(tmp, net, spec) if verify else {}
-        if diffs and max(diffs.values()) > TOLERANCE:
+        if diffs and max(diffs.values()) > tolerance:
             raise EvgraspError(f"{path}: ONNX outputs differ from PyTorch by "
-                               f"{max(diffs.values()):.2e} (> {TOLERANCE:g}); not written")
+                               f"{max(diffs.values()):.2e} (> {tolerance:g}); not written")
     return diffs
+
+
+def quantize_dense(path: str | os.PathLike) -> None:
+    """Quantise the dense layers of the ONNX model at ``path`` to int8 weights, in place."""
+    import onnx
+
+    try:
+        from onnxruntime.quantization import QuantType, quantize_dynamic
+    except ImportError:
+        raise EvgraspError("int8 export needs ONNX Runtime: pip install 'evgrasp[deploy]'") from None
+    path = os.fspath(path)
+    fp32 = path + ".fp32"
+    os.replace(path, fp32)
+    try:
+        with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            logging.getLogger("onnxruntime").setLevel(logging.ERROR)
+            logging.getLogger().setLevel(logging.ERROR)
+            quantize_dynamic(fp32, path, op_types_to_quantize=["Gemm", "MatMul"],
+                             weight_type=QuantType.QInt8)
+    finally:
+        os.unlink(fp32)
+    proto = onnx.load_model(path)
+    meta = {p.key: p.value for p in proto.metadata_props}
+    meta[QUANTIZATION_KEY] = "int8-dense"
+    del proto.metadata_props[:]
+    for key, value in meta.items():
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = key, value
+    onnx.save_model(proto, path)
 
 
 def compare_with_torch(onnx_path: str | os.PathLike, net: nn.Module, spec: ModelSpec,
