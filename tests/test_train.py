@@ -148,6 +148,7 @@ def test_demo_config_trains_from_memory_with_fused_adam(trained, tmp_path):
                    "--trainer.precision", "32-true", "--checkpoint.dirpath", tmp_path / "ckpt",
                    "--trainer.logger", "false", "--quiet", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
+    assert "LeafSpec" not in proc.stderr and "will be overridden" not in proc.stderr, proc.stderr
     ckpt = torch.load(tmp_path / "ckpt" / "last.ckpt", map_location="cpu", weights_only=False)
     group = ckpt["optimizer_states"][0]["param_groups"][0]
     assert group["fused"] is True and group["lr"] < 1e-3  # one cosine step down from 1e-3

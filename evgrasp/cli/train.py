@@ -190,6 +190,12 @@ def run_lightning(argv: list[str]) -> int:
     try:
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", message="LightningCLI's args parameter")
+            # noise that tells the user nothing: Lightning 2.6's own use of a torch API that
+            # torch 2.13 deprecates, and the notice that a config's optimizer/lr_scheduler
+            # replace the module's default optimiser (which is what configs/demo.yaml asks for)
+            warnings.filterwarnings("ignore", message=r"`isinstance\(treespec, LeafSpec\)`")
+            warnings.filterwarnings("ignore", message=r"`\w+\.configure_optimizers` will be "
+                                                      r"overridden by")
             cli_class([argv[0], *rest], quiet=bool(quiet))
     except ArgumentError as exc:
         raise EvgraspError(one_line(str(exc))) from None
