@@ -127,6 +127,16 @@ def test_coordinates_outside_the_sensor_name_the_byte(tmp_path):
     with pytest.raises(FormatError, match="outside") as info:
         read_all(path3)
     assert info.value.offset == len(CAER_HEAD) + 28
+    # .npy with wide integer fields: the coordinate is checked (and shown) before it is
+    # narrowed to int16, and the error names the bad record's byte
+    wide = np.zeros(3, [("t", "<i8"), ("x", "<i4"), ("y", "<i4"), ("p", "u1")])
+    wide["t"], wide["x"], wide["y"] = [1, 2, 3], [5, 70_000 + 5, 7], [1, 1, 1]
+    path4 = tmp_path / "o.npy"
+    np.save(path4, wide)
+    (tmp_path / "o.npy.json").write_text('{"width": 346, "height": 260, "camera": ""}')
+    with pytest.raises(FormatError, match=r"\(70005, 1\) is outside the 346x260") as info:
+        read_all(path4)
+    assert info.value.offset == path4.stat().st_size - 2 * wide.dtype.itemsize
 
 
 def test_small_backwards_steps_are_kept_and_counted_large_ones_fail(tmp_path):

@@ -39,6 +39,38 @@ def check_block(t, x, y, width, height, last_t, has_last):
 
 
 @nb.njit(cache=True, nogil=True)
+def copy_check_fields(ts, xs, ys, ps, width, height, last_t, has_last, out_t, out_x, out_y,
+                      out_p):
+    """Copy record fields of any integer types (strided views of a structured block) into the
+    contiguous ``out_*`` columns and check them in the same pass; the counters of
+    :func:`check_block`, the coordinates tested before they are narrowed to int16."""
+    bad = -1
+    n_back = 0
+    worst = 0
+    worst_i = -1
+    n = len(ts)
+    prev = last_t if has_last else (np.int64(ts[0]) if n else 0)
+    for i in range(n):
+        ti = np.int64(ts[i])
+        xi = np.int64(xs[i])
+        yi = np.int64(ys[i])
+        if bad < 0 and (xi < 0 or xi >= width or yi < 0 or yi >= height):
+            bad = i
+        step = ti - prev
+        if step < 0:
+            n_back += 1
+            if -step > worst:
+                worst = -step
+                worst_i = i
+        prev = ti
+        out_t[i] = ti
+        out_x[i] = xi
+        out_y[i] = yi
+        out_p[i] = ps[i]
+    return bad, n_back, worst, worst_i, prev
+
+
+@nb.njit(cache=True, nogil=True)
 def copy_fields(ts, xs, ys, ps, out_t, out_x, out_y, out_p, start):
     """Copy strided record fields (a dv-processing batch) into contiguous arrays at ``start``."""
     for i in range(len(ts)):

@@ -94,12 +94,21 @@ class Recording:
         from evgrasp.io._kernels import check_block
 
         width, height = self.sensor_size
-        has_last = self._last_t is not None
-        bad, n_back, worst, worst_i, last = check_block(t, x, y, width, height,
-                                                        self._last_t or 0, has_last)
+        checks = check_block(t, x, y, width, height, self._last_t or 0, self._last_t is not None)
+        return self._accept(t, x, y, p, checks, offset_of)
+
+    def _accept(self, t: np.ndarray, x: np.ndarray, y: np.ndarray, p: np.ndarray,
+                checks: tuple, offset_of: Callable[[int], int] | int | None = None,
+                bad_xy: tuple[int, int] | None = None) -> Events:
+        """Act on the counters of :func:`~evgrasp.io._kernels.check_block` (or of a kernel
+        that copied and checked in one pass): raise for a bad event, count the steps back.
+        ``bad_xy`` gives the bad event's coordinates when ``x``/``y`` may have wrapped."""
+        width, height = self.sensor_size
+        bad, n_back, worst, worst_i, last = checks
         if bad >= 0:
             where = offset_of(bad) if callable(offset_of) else offset_of
-            raise FormatError(self.path, f"event at ({int(x[bad])}, {int(y[bad])}) is outside "
+            bx, by = bad_xy if bad_xy is not None else (int(x[bad]), int(y[bad]))
+            raise FormatError(self.path, f"event at ({bx}, {by}) is outside "
                                          f"the {width}x{height} sensor", where)
         if worst > MAX_BACKWARDS_US:
             where = offset_of(worst_i) if callable(offset_of) else offset_of

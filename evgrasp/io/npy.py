@@ -19,6 +19,7 @@ import numpy as np
 
 from evgrasp.errors import FormatError
 from evgrasp.events import EVENT_DTYPE, Events
+from evgrasp.io._kernels import copy_check_fields
 from evgrasp.io.base import Recording
 
 MAGIC = b"\x93NUMPY"
@@ -76,16 +77,19 @@ class NpyRecording(Recording):
         self._inferred = inferred
 
     def _blocks(self, max_events: int) -> Iterator[tuple[int, np.ndarray]]:
-        """(index of the first record, block of records) over the intact records."""
+        """(index of the first record, block of records) over the intact records; the block
+        is one buffer reused from block to block (``readinto``: no new memory per block)."""
+        buffer = np.empty(min(max_events, max(self.n_whole, 1)), self.dtype)
         with open(self.path, "rb") as f:
             f.seek(self.data_offset)
             done = 0
             while done < self.n_whole:
-                block = np.fromfile(f, dtype=self.dtype, count=min(max_events, self.n_whole - done))
-                if not len(block):
+                n = min(len(buffer), self.n_whole - done)
+                got = f.readinto(memoryview(buffer[:n]).cast("B")) // self.dtype.itemsize
+                if not got:
                     break
-                yield done, block
-                done += len(block)
+                yield done, buffer[:got]
+                done += got
 
     def _infer_size(self, path: Path) -> tuple[int, int]:
         width = height = 0
@@ -95,11 +99,19 @@ class NpyRecording(Recording):
 
     def _chunks(self, max_events: int) -> Iterator[Events]:
         self.stats["sensor_size_inferred"] = int(self._inferred)
+        width, height = self.sensor_size
         for first, block in self._blocks(max_events):
-            t = block["t"].astype(np.int64)
-            yield self._events(t, block["x"].astype(np.int16), block["y"].astype(np.int16),
-                               block["p"].astype(np.uint8),
-                               self.data_offset + first * self.dtype.itemsize)
+            n = len(block)
+            t, x, y = np.empty(n, np.int64), np.empty(n, np.int16), np.empty(n, np.int16)
+            p = np.empty(n, np.uint8)
+            checks = copy_check_fields(block["t"], block["x"], block["y"], block["p"], width,
+                                       height, self._last_t or 0, self._last_t is not None,
+                                       t, x, y, p)
+            bad = checks[0]
+            yield self._accept(t, x, y, p, checks,
+                               lambda i, first=first: self.data_offset
+                               + (first + i) * self.dtype.itemsize,
+                               (int(block["x"][bad]), int(block["y"][bad])) if bad >= 0 else None)
         if self.n_whole < self.n_records:
             start = self.data_offset + self.n_whole * self.dtype.itemsize
             self._warn_dropped(start, self.path.stat().st_size - start,
