@@ -54,6 +54,45 @@ def matmul_peak(dtype: torch.dtype, n: int = 2048, seconds: float = 1.5) -> floa
     return 2 * n**3 / best / 1e9
 
 
+def memory_bandwidth(mb: int = 256, repeats: int = 5) -> float:
+    """Practical memory bandwidth in GB/s: the best copy of a large array (read + write)."""
+    src = np.ones(mb << 17, np.float64)  # mb MiB
+    dst = np.empty_like(src)
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        np.copyto(dst, src)
+        best = min(best, time.perf_counter() - t)
+    return 2 * src.nbytes / best / 1e9
+
+
+def roofline_ms(net: torch.nn.Module, input_size: tuple[int, int], peak: float,
+                bandwidth: float, dense_bytes_per_weight: int = 4) -> float:
+    """A per-layer roofline at batch 1: each conv and dense layer takes the longer of its FLOPs
+    at ``peak`` and its weights read once at ``bandwidth`` (activations assumed in cache).
+
+    The dense layers after the flatten are memory-bound at batch 1 (2 FLOPs per weight read),
+    which a FLOP-only limit cannot see."""
+    times: list[float] = []
+
+    def hook(module, inputs, output):
+        w = module.weight
+        if isinstance(module, torch.nn.Linear):
+            flops, nbytes = 2 * w.numel(), w.numel() * dense_bytes_per_weight
+        else:
+            flops = 2 * w.numel() * output.shape[-1] * output.shape[-2]
+            nbytes = w.numel() * 4
+        times.append(max(flops / (peak * 1e9), nbytes / (bandwidth * 1e9)))
+
+    layers = [m for m in net.modules() if isinstance(m, (torch.nn.Conv2d, torch.nn.Linear))]
+    handles = [m.register_forward_hook(hook) for m in layers]
+    with torch.inference_mode():
+        net(torch.zeros(1, 3, *input_size))
+    for h in handles:
+        h.remove()
+    return sum(times) * 1e3
+
+
 def model_flops(net: torch.nn.Module, input_size: tuple[int, int]) -> float:
     """FLOPs (2 per multiply-add) of one frame, counted by torch.utils.flop_counter."""
     from torch.utils.flop_counter import FlopCounterMode
@@ -74,10 +113,13 @@ def windows_of_recording() -> list:
 
 
 def latency(predictor: Predictor, pieces: list, sensor_size, repeats: int) -> np.ndarray:
-    """Milliseconds per window for encode (StreamEncoder.push) + preprocess + inference."""
+    """Milliseconds per window for encode (StreamEncoder.push) + preprocess + inference.
+
+    One path at a time: interleaving paths window by window makes PyTorch's and ONNX Runtime's
+    spinning thread pools fight over the cores and slows every path 1.5-3x."""
     cfg = EncoderConfig()
     out = []
-    while len(out) < repeats:
+    while len(out) < repeats + 2:
         enc = StreamEncoder(cfg, sensor_size)
         for piece in pieces:
             t = time.perf_counter()
@@ -147,15 +189,18 @@ def main() -> int:
     sensor = events.sensor_size
     load = os.getloadavg()
     peak32, peak16 = matmul_peak(torch.float32), matmul_peak(torch.bfloat16)
+    bandwidth = memory_bandwidth()
     print(f"Machine: {cpu_model()}, {os.cpu_count()} cores visible, {args.threads} threads; "
           f"torch {torch.__version__}; load average before the run "
           f"{load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f}")
-    print(f"Matmul peak (2048^2, best run): fp32 {peak32:.0f} GFLOP/s, bf16 {peak16:.0f} GFLOP/s")
+    print(f"Matmul peak (2048^2, best run): fp32 {peak32:.0f} GFLOP/s, bf16 {peak16:.0f} GFLOP/s; "
+          f"memory bandwidth (256 MiB copy, best of 5): {bandwidth:.1f} GB/s")
     print(f"Windows: 20 ms windows of {RECORDING.name} ({len(events) / len(pieces):.0f} events "
           f"per window), encoded frequency+SAE+LIF at {sensor[0]}x{sensor[1]}\n")
     print("| input | path | latency median (ms) | latency p99 (ms) | batch 16 (frames/s) | "
-          "batch 64 (frames/s) | GFLOP/frame | compute limit (ms) | median / limit |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          "batch 64 (frames/s) | GFLOP/frame | compute limit (ms) | median / limit | "
+          "roofline limit (ms) | median / roofline |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         for size in sizes:
             torch.manual_seed(0)
@@ -175,15 +220,18 @@ def main() -> int:
                      ("ONNX Runtime fp32", OnnxBackend(onnx_path, threads=args.threads), peak32),
                      ("ONNX Runtime fp32, int8 dense (`--int8-dense`)",
                       OnnxBackend(int8_path, threads=args.threads), peak32)]
+            dense_bytes = {"ONNX Runtime fp32, int8 dense (`--int8-dense`)": 1,
+                           "PyTorch bf16 + channels-last": 2}
             for name, backend, peak in paths:
-                predictor = Predictor(spec, backend)
-                lat = latency(predictor, pieces, sensor, args.repeats)
+                lat = latency(Predictor(spec, backend), pieces, sensor, args.repeats)
                 tp = [throughput(backend, size, b) for b in (16, 64)]
                 limit = flops / (peak * 1e9) * 1e3
+                roof = roofline_ms(net, size, peak, bandwidth, dense_bytes.get(name, 4))
                 med = float(np.median(lat))
                 print(f"| {size[0]}x{size[1]} | {name} | {med:.1f} | "
                       f"{np.percentile(lat, 99):.1f} | {tp[0]:.0f} | {tp[1]:.0f} | "
-                      f"{flops / 1e9:.2f} | {limit:.1f} | {med / limit:.1f}x |", flush=True)
+                      f"{flops / 1e9:.2f} | {limit:.1f} | {med / limit:.1f}x | {roof:.1f} | "
+                      f"{med / roof:.1f}x |", flush=True)
     enc_ms = encode_only(pieces, sensor, args.repeats)
     print(f"\nEncode alone (StreamEncoder.push of one window's events): median "
           f"{np.median(enc_ms):.2f} ms, p99 {np.percentile(enc_ms, 99):.2f} ms; preprocessing "
