@@ -101,9 +101,9 @@ def test_augmentation_keeps_box_on_the_object(tmp_path):
 
 
 def test_hdf5_is_opened_lazily_per_process(toy):
-    dm = GraspDataModule([str(toy)], input_size=(16, 16), num_workers=0)
+    dm = GraspDataModule([str(toy)], input_size=(16, 16), num_workers=0, cache=False)
     ds = dm.dataset("train")
-    assert ds._handles == {}
+    assert ds._handles == {} and ds.images is None
     ds[0]
     assert len(ds._handles) == 1
     clone = pickle.loads(pickle.dumps(ds))  # what a spawned worker receives
@@ -145,7 +145,7 @@ def test_bad_files(tmp_path):
 def test_memory_cache_serves_the_same_items(toy, augment):
     """``cache=True`` gives exactly the items read from HDF5, and no HDF5 handle per item."""
     kw = dict(input_size=(24, 32), num_workers=0, augment=augment, seed=2)
-    plain = GraspDataModule([str(toy)], **kw)
+    plain = GraspDataModule([str(toy)], cache=False, **kw)
     cached = GraspDataModule([str(toy)], cache=True, **kw)
     for name in ("train", "val", "test"):
         a, b = plain.dataset(name), cached.dataset(name)
@@ -161,3 +161,17 @@ def test_memory_cache_serves_the_same_items(toy, augment):
     images = cached.dataset("test").images
     cached.setup("test")
     assert cached.dataset("test").images is images
+
+
+def test_cache_default_follows_the_size_of_the_frames(toy, monkeypatch):
+    """cache=None: in memory when all resized frames fit in CACHE_AUTO_BYTES, HDF5 otherwise."""
+    import evgrasp.data.datamodule as dmod
+
+    small = GraspDataModule([str(toy)], input_size=(24, 32), num_workers=0)
+    assert small.cache is None and small.use_cache and small.dataset("train").images is not None
+    need = len(small.labels) * 3 * 24 * 32
+    monkeypatch.setattr(dmod, "CACHE_AUTO_BYTES", need - 1)
+    big = GraspDataModule([str(toy)], input_size=(24, 32), num_workers=0)
+    assert not big.use_cache and big.dataset("train").images is None
+    monkeypatch.setattr(dmod, "CACHE_AUTO_BYTES", need)
+    assert GraspDataModule([str(toy)], input_size=(24, 32), num_workers=0).use_cache

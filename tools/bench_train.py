@@ -116,7 +116,8 @@ def main() -> None:
             for cache in (False, True):
                 rate, workers = max(load_rate(path, size, args.batch, n_batches=24, cache=cache)
                                     for _ in range(args.repeat))
-                kind = "in memory (`cache`), 0 workers" if cache else f"HDF5, {workers} workers"
+                kind = ("in memory (`cache`, the default up to 1 GiB), 0 workers" if cache
+                        else f"HDF5 (`cache=False`), {workers} workers")
                 print(f"| {size}x{size} | {kind} | {rate:.0f} | {fp32[size]:.1f} | "
                       f"{rate / fp32[size]:.1f}x | {best[size]:.1f} | {rate / best[size]:.1f}x |",
                       flush=True)

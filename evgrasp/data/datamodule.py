@@ -21,6 +21,8 @@ from evgrasp.data.dataset import (
 from evgrasp.errors import EvgraspError
 
 Split = Literal["image", "recording", "object", "all"]
+#: ``cache=None`` keeps the resized frames in memory up to this size (all splits together)
+CACHE_AUTO_BYTES = 1 << 30
 
 
 def split_indices(labels: FrameLabels, split: str, val_fraction: float, test_fraction: float,
@@ -76,13 +78,14 @@ class GraspDataModule(pl.LightningDataModule):
     ``cache=True`` reads each split's frames once, resized, into memory (N x H x W x C bytes,
     e.g. 110 MB for 4,000 frames at 96 x 96) and serves every epoch from there: no HDF5
     decompression or resize per item, so ``num_workers=0`` is enough and the cores stay with
-    training.
+    training. ``cache=None`` (the default) caches when all labelled frames take at most
+    :data:`CACHE_AUTO_BYTES` at the input size, and reads HDF5 per item otherwise.
     """
 
     def __init__(self, frames: list[str] | str, input_size: tuple[int, int] = (224, 224),
                  split: Split = "image", val_fraction: float = 0.15, test_fraction: float = 0.15,
                  seed: int = 0, batch_size: int = 16, num_workers: int = 2, augment: bool = False,
-                 flip_p: float = 0.5, max_shift: float = 0.1, cache: bool = False):
+                 flip_p: float = 0.5, max_shift: float = 0.1, cache: bool | None = None):
         super().__init__()
         self.frames = [str(p) for p in ([frames] if isinstance(frames, str) else frames)]
         self.input_size = (int(input_size[0]), int(input_size[1]))
@@ -99,7 +102,7 @@ class GraspDataModule(pl.LightningDataModule):
         self.encoder: dict[str, Any] = encoder_attrs(self.metas[0])
         self.labels = load_labels(self.metas, self.class_names)
         self.splits = split_indices(self.labels, split, self.val_fraction, self.test_fraction, self.seed)
-        self.cache = bool(cache)
+        self.cache = cache
         self.datasets: dict[str, FramesDataset] = {}
         self._images: dict[tuple[str, tuple[int, int]], Any] = {}
 
@@ -108,7 +111,7 @@ class GraspDataModule(pl.LightningDataModule):
         if name not in self.datasets:
             labels = self.labels.subset(self.splits[name])
             images = None
-            if self.cache:
+            if self.use_cache:
                 key = (name, self.input_size)
                 if key not in self._images:
                     self._images[key] = load_images(self.frames, labels, self.input_size)
@@ -118,6 +121,14 @@ class GraspDataModule(pl.LightningDataModule):
                 augment=self.augment and name == "train", flip_p=self.flip_p,
                 max_shift=self.max_shift, seed=self.seed, images=images)
         return self.datasets[name]
+
+    @property
+    def use_cache(self) -> bool:
+        """Whether frames are served from memory (``cache``, or the automatic choice)."""
+        if self.cache is not None:
+            return bool(self.cache)
+        need = len(self.labels) * self.in_channels * self.input_size[0] * self.input_size[1]
+        return need <= CACHE_AUTO_BYTES
 
     def setup(self, stage: str | None = None) -> None:
         self.datasets = {}  # the input size may have changed since (e.g. taken from a checkpoint)
