@@ -47,7 +47,7 @@ def write_recording(path: str | os.PathLike, chunks: Iterable[Events] | Events,
                     sensor_size: tuple[int, int], camera: str = "", force: bool = True) -> int:
     """Write events to ``path`` in the format its extension names; returns the event count.
 
-    ``.aedat`` = AEDAT 2.0, ``.aedat3`` = 3.1, ``.aedat4`` = 4.0 (dv-processing), ``.npy`` =
+    ``.aedat`` = AEDAT 2.0, ``.aedat3`` = 3.1, ``.aedat4`` = 4.0 (time-sorted events), ``.npy`` =
     structured array plus a ``.npy.json`` sidecar with size and camera. The file appears only
     when complete (temporary file renamed); ``force=False`` refuses an existing file.
     """
@@ -56,7 +56,7 @@ def write_recording(path: str | os.PathLike, chunks: Iterable[Events] | Events,
     sensor_size = (int(sensor_size[0]), int(sensor_size[1]))
     if isinstance(chunks, Events):
         chunks = [chunks]
-    checked = _checked(path, chunks, sensor_size)
+    checked = _checked(path, chunks, sensor_size, time_sorted=fmt == "aedat4")
     with atomic_output(path, force=force) as tmp:
         if fmt == "aedat2":
             from evgrasp.io.aedat2 import write_aedat2 as write
@@ -75,12 +75,21 @@ def write_recording(path: str | os.PathLike, chunks: Iterable[Events] | Events,
     return total
 
 
-def _checked(path: Path, chunks: Iterable[Events], sensor_size: tuple[int, int]):
-    """Pass the chunks through, refusing events outside the sensor (a file must be readable)."""
+def _checked(path: Path, chunks: Iterable[Events], sensor_size: tuple[int, int],
+             time_sorted: bool = False):
+    """Pass the chunks through, refusing events outside the sensor (a file must be readable)
+    and, with ``time_sorted``, steps back in time (errors name ``path``, not the temporary)."""
     width, height = sensor_size
+    last_t = None
     for chunk in chunks:
         if len(chunk) and (int(chunk.x.min()) < 0 or int(chunk.x.max()) >= width
                            or int(chunk.y.min()) < 0 or int(chunk.y.max()) >= height):
             raise EvgraspError(f"{path}: events outside the {width}x{height} sensor; "
                                "not written")
+        if time_sorted and len(chunk):
+            t = chunk.t
+            if (last_t is not None and int(t[0]) < last_t) or bool((t[1:] < t[:-1]).any()):
+                raise EvgraspError(f"{path}: AEDAT 4.0 needs non-decreasing timestamps; "
+                                   "sort the events first (not written)")
+            last_t = int(t[-1])
         yield chunk
