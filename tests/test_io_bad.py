@@ -165,6 +165,10 @@ def test_writers_refuse_what_a_file_cannot_hold(tmp_path):
     with pytest.raises(EvgraspError, match="non-decreasing") as info:
         write_recording(tmp_path / "b.aedat4", back, back.sensor_size, "")
     assert str(info.value).startswith(f"{tmp_path / 'b.aedat4'}: ")  # not the temporary name
+    negative = Events([-5, 1], [0, 1], [0, 0], [1, 1], (346, 260))
+    with pytest.raises(EvgraspError, match="negative timestamps") as info:
+        write_recording(tmp_path / "n.aedat3", negative, negative.sensor_size, "")
+    assert str(info.value).startswith(f"{tmp_path / 'n.aedat3'}: ")
     with pytest.raises(EvgraspError, match="extension"):
         write_recording(tmp_path / "x.csv", back, back.sensor_size, "")
     assert sorted(p.name for p in tmp_path.iterdir()) == []  # nothing half-written left

@@ -56,7 +56,7 @@ def write_recording(path: str | os.PathLike, chunks: Iterable[Events] | Events,
     sensor_size = (int(sensor_size[0]), int(sensor_size[1]))
     if isinstance(chunks, Events):
         chunks = [chunks]
-    checked = _checked(path, chunks, sensor_size, time_sorted=fmt == "aedat4")
+    checked = _checked(path, chunks, sensor_size)
     with atomic_output(path, force=force) as tmp:
         if fmt == "aedat2":
             from evgrasp.io.aedat2 import write_aedat2 as write
@@ -66,7 +66,13 @@ def write_recording(path: str | os.PathLike, chunks: Iterable[Events] | Events,
             from evgrasp.io.aedat4 import write_aedat4 as write
         else:
             from evgrasp.io.npy import write_npy as write
-        total = write(tmp, checked, sensor_size, camera)
+        try:
+            total = write(tmp, checked, sensor_size, camera)
+        except EvgraspError as exc:
+            # a writer refusing the events names the file it writes: the temporary one
+            if type(exc) is EvgraspError and str(tmp) in str(exc):
+                raise EvgraspError(str(exc).replace(str(tmp), str(path))) from None
+            raise
         if fmt == "npy":
             from evgrasp.io.npy import sidecar_path, write_sidecar
 
@@ -75,21 +81,12 @@ def write_recording(path: str | os.PathLike, chunks: Iterable[Events] | Events,
     return total
 
 
-def _checked(path: Path, chunks: Iterable[Events], sensor_size: tuple[int, int],
-             time_sorted: bool = False):
-    """Pass the chunks through, refusing events outside the sensor (a file must be readable)
-    and, with ``time_sorted``, steps back in time (errors name ``path``, not the temporary)."""
+def _checked(path: Path, chunks: Iterable[Events], sensor_size: tuple[int, int]):
+    """Pass the chunks through, refusing events outside the sensor (a file must be readable)."""
     width, height = sensor_size
-    last_t = None
     for chunk in chunks:
         if len(chunk) and (int(chunk.x.min()) < 0 or int(chunk.x.max()) >= width
                            or int(chunk.y.min()) < 0 or int(chunk.y.max()) >= height):
             raise EvgraspError(f"{path}: events outside the {width}x{height} sensor; "
                                "not written")
-        if time_sorted and len(chunk):
-            t = chunk.t
-            if (last_t is not None and int(t[0]) < last_t) or bool((t[1:] < t[:-1]).any()):
-                raise EvgraspError(f"{path}: AEDAT 4.0 needs non-decreasing timestamps; "
-                                   "sort the events first (not written)")
-            last_t = int(t[-1])
         yield chunk
