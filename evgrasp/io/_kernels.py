@@ -12,6 +12,21 @@ import numpy as np
 WRAP_HALF = np.int64(1) << 31
 
 
+@nb.njit(inline="always")
+def _check_event(i, ti, xi, yi, width, height, prev, bad, n_back, worst, worst_i):
+    """One event's share of the checks: the first index outside the sensor, and the count,
+    largest size and index of the steps back in time (``prev`` = the previous timestamp)."""
+    if bad < 0 and (xi < 0 or xi >= width or yi < 0 or yi >= height):
+        bad = i
+    step = ti - prev
+    if step < 0:
+        n_back += 1
+        if -step > worst:
+            worst = -step
+            worst_i = i
+    return bad, n_back, worst, worst_i
+
+
 @nb.njit(cache=True, nogil=True)
 def check_block(t, x, y, width, height, last_t, has_last):
     """(first bad index or -1, steps back, largest step back, index of it, last t).
@@ -24,16 +39,8 @@ def check_block(t, x, y, width, height, last_t, has_last):
     worst_i = -1
     prev = last_t if has_last else (t[0] if len(t) else 0)
     for i in range(len(t)):
-        xi = x[i]
-        yi = y[i]
-        if bad < 0 and (xi < 0 or xi >= width or yi < 0 or yi >= height):
-            bad = i
-        step = t[i] - prev
-        if step < 0:
-            n_back += 1
-            if -step > worst:
-                worst = -step
-                worst_i = i
+        bad, n_back, worst, worst_i = _check_event(i, t[i], x[i], y[i], width, height, prev,
+                                                   bad, n_back, worst, worst_i)
         prev = t[i]
     return bad, n_back, worst, worst_i, prev
 
@@ -54,14 +61,8 @@ def copy_check_fields(ts, xs, ys, ps, width, height, last_t, has_last, out_t, ou
         ti = np.int64(ts[i])
         xi = np.int64(xs[i])
         yi = np.int64(ys[i])
-        if bad < 0 and (xi < 0 or xi >= width or yi < 0 or yi >= height):
-            bad = i
-        step = ti - prev
-        if step < 0:
-            n_back += 1
-            if -step > worst:
-                worst = -step
-                worst_i = i
+        bad, n_back, worst, worst_i = _check_event(i, ti, xi, yi, width, height, prev,
+                                                   bad, n_back, worst, worst_i)
         prev = ti
         out_t[i] = ti
         out_x[i] = xi
@@ -171,14 +172,8 @@ def decode_events_aedat4(words, width, height, last_t, has_last, out_t, out_x, o
         rest = words[2 * i + 1]
         xi = np.int16(rest & 0xFFFF)
         yi = np.int16((rest >> 16) & 0xFFFF)
-        if bad < 0 and (xi < 0 or xi >= width or yi < 0 or yi >= height):
-            bad = i
-        step = ti - prev
-        if step < 0:
-            n_back += 1
-            if -step > worst:
-                worst = -step
-                worst_i = i
+        bad, n_back, worst, worst_i = _check_event(i, ti, xi, yi, width, height, prev,
+                                                   bad, n_back, worst, worst_i)
         prev = ti
         out_t[at + i] = ti
         out_x[at + i] = xi
