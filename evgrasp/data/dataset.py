@@ -215,8 +215,8 @@ def load_images(paths: Sequence[str | os.PathLike], labels: FrameLabels,
     """
     reader = FramesDataset(paths, labels, input_size)
     h, w = reader.input_size
-    first = reader.read_frame(0) if len(labels) else np.zeros((h, w, 1), np.uint8)
-    out = np.empty((len(labels), h, w, first.shape[2]), np.uint8)
+    channels = reader._frames(int(labels.file[0])).shape[1] if len(labels) else 1
+    out = np.empty((len(labels), h, w, channels), np.uint8)
     for i in np.lexsort((labels.frame, labels.file)):  # sequential reads of each file
         out[i] = reader.read_frame(int(i))
     reader.close()

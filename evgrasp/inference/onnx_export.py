@@ -78,10 +78,7 @@ def export_onnx(spec: ModelSpec, net: nn.Module, path: str | os.PathLike, force:
     net = net.eval().float()
     example = torch.rand(2, spec.in_channels, *spec.input_size)
     proto = _export_proto(net, example, opset)
-    del proto.metadata_props[:]
-    for key, value in spec.to_metadata().items():
-        entry = proto.metadata_props.add()
-        entry.key, entry.value = key, value
+    _set_metadata(proto, spec.to_metadata())
     proto.producer_name = "evgrasp"
     tolerance = INT8_TOLERANCE if int8_dense else TOLERANCE
     with atomic_output(path, force=force) as tmp:
@@ -116,13 +113,17 @@ def quantize_dense(path: str | os.PathLike) -> None:
     finally:
         os.unlink(fp32)
     proto = onnx.load_model(path)
-    meta = {p.key: p.value for p in proto.metadata_props}
-    meta[QUANTIZATION_KEY] = "int8-dense"
+    _set_metadata(proto, {**{p.key: p.value for p in proto.metadata_props},
+                          QUANTIZATION_KEY: "int8-dense"})
+    onnx.save_model(proto, path)
+
+
+def _set_metadata(proto, meta: dict[str, str]) -> None:
+    """Replace the model's ``metadata_props`` with ``meta``."""
     del proto.metadata_props[:]
     for key, value in meta.items():
         entry = proto.metadata_props.add()
         entry.key, entry.value = key, value
-    onnx.save_model(proto, path)
 
 
 def compare_with_torch(onnx_path: str | os.PathLike, net: nn.Module, spec: ModelSpec,
