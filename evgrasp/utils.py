@@ -39,3 +39,11 @@ def atomic_output(path: str | os.PathLike, force: bool = False) -> Iterator[Path
 def stderr_is_terminal() -> bool:
     """Whether progress bars should be shown (only on a terminal)."""
     return sys.stderr.isatty()
+
+
+def usable_cores() -> int:
+    """CPU cores this process may run on (``taskset`` and cgroups included where visible)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1

@@ -9,14 +9,7 @@ import numpy as np
 
 from evgrasp.errors import EvgraspError
 from evgrasp.inference.spec import ModelSpec
-
-
-def usable_cores() -> int:
-    """CPU cores this process may run on (affinity-aware)."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
+from evgrasp.utils import usable_cores
 
 
 def softmax(logits: np.ndarray) -> np.ndarray:

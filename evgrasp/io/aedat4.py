@@ -30,6 +30,7 @@ from evgrasp.io._aedat4_read import event_packet, event_words, read_header
 from evgrasp.io._kernels import copy_fields, decode_events_aedat4
 from evgrasp.io.aedat4_writer import PACKET_EVENTS, write_aedat4  # noqa: F401 (public here too)
 from evgrasp.io.base import MAX_BACKWARDS_US, Recording, RecoveryWarning
+from evgrasp.utils import usable_cores
 
 MAGIC = b"#!AER-DAT4.0"
 #: compressed bytes read ahead of the consumer, at most (at least one packet is always read)
@@ -40,14 +41,6 @@ MAX_PACKET_BYTES = 256 << 20
 MAX_UNPACKED_BYTES = 1 << 30
 #: a chunk's first allocation; it doubles up to ``max_events`` when that is larger
 _FIRST_CAPACITY = 1 << 20
-
-
-def usable_cores() -> int:
-    """CPU cores this process may run on (``taskset`` and cgroups included where visible)."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # not Linux
-        return os.cpu_count() or 1
 
 
 def _decompressor(compression: int) -> Callable[[bytes], bytes] | None:
