@@ -19,7 +19,7 @@ import numpy as np
 from evgrasp.errors import EvgraspError, FormatError
 from evgrasp.events import Events
 from evgrasp.io._kernels import decode_davis_aedat2
-from evgrasp.io.base import Recording, parse_size_line, sensor_from_name
+from evgrasp.io.base import Recording, event_columns, parse_size_line, sensor_from_name
 
 MAGIC = b"#!AER-DAT2.0"
 _RAW = np.dtype([("a", ">u4"), ("t", ">u4")])
@@ -103,9 +103,8 @@ class Aedat2Recording(Recording):
                 got = f.readinto(buf)
                 n = got // _RAW.itemsize
                 if n:
-                    t = np.empty(n, np.int64)
-                    x, y = np.empty(n, np.int16), np.empty(n, np.int16)
-                    p, src = np.empty(n, np.uint8), np.empty(n, np.int64)
+                    t, x, y, p = event_columns(n)
+                    src = np.empty(n, np.int64)
                     k, n_aps, n_ext, wraps, prev_raw, wrap_us = decode_davis_aedat2(
                         raw, n, width, height, prev_raw, has_prev, wrap_us, t, x, y, p, src)
                     has_prev = has_prev or k > 0

@@ -20,7 +20,7 @@ import numpy as np
 from evgrasp.errors import EvgraspError, FormatError
 from evgrasp.events import Events
 from evgrasp.io._kernels import decode_polarity_aedat3
-from evgrasp.io.base import Rebatcher, Recording, parse_size_line, sensor_from_name
+from evgrasp.io.base import Rebatcher, Recording, event_columns, parse_size_line, sensor_from_name
 
 MAGIC = b"#!AER-DAT3.1"
 END_HEADER = b"#!END-HEADER"
@@ -140,8 +140,8 @@ class Aedat3Recording(Recording):
         counts = np.array([len(r) // 2 for r, _, _ in pending], dtype=np.int64)
         overflows = np.array([o for _, o, _ in pending], dtype=np.int64)
         n = len(words) // 2
-        t, x, y = np.empty(n, np.int64), np.empty(n, np.int16), np.empty(n, np.int16)
-        p, src = np.empty(n, np.uint8), np.empty(n, np.int64)
+        t, x, y, p = event_columns(n)
+        src = np.empty(n, np.int64)
         k, n_invalid = decode_polarity_aedat3(words, counts, overflows, t, x, y, p, src)
         self.stats["skipped_invalid"] += int(n_invalid)
         starts = np.array([o for _, _, o in pending], dtype=np.int64)

@@ -29,7 +29,7 @@ from evgrasp.io import _aedat4_format as fmt
 from evgrasp.io._aedat4_read import event_packet, event_words, read_header
 from evgrasp.io._kernels import copy_fields, decode_events_aedat4
 from evgrasp.io.aedat4_writer import PACKET_EVENTS, write_aedat4  # noqa: F401 (public here too)
-from evgrasp.io.base import MAX_BACKWARDS_US, Recording, RecoveryWarning
+from evgrasp.io.base import MAX_BACKWARDS_US, Recording, RecoveryWarning, event_columns
 from evgrasp.utils import usable_cores
 
 MAGIC = b"#!AER-DAT4.0"
@@ -199,14 +199,10 @@ class _ChunkSink:
     def __init__(self, rec: Aedat4Recording, max_events: int):
         self.rec, self.max_events = rec, max_events
         self.capacity = min(max_events, _FIRST_CAPACITY)
-        self.columns = self._new(self.capacity)
+        self.columns = event_columns(self.capacity)
         self.filled = 0
         self.last_t, self.has_last = 0, False
 
-    @staticmethod
-    def _new(n: int) -> list[np.ndarray]:
-        return [np.empty(n, np.int64), np.empty(n, np.int16), np.empty(n, np.int16),
-                np.empty(n, np.uint8)]
 
     def add(self, data: bytes, start: int, n: int, offset: int) -> Iterator[Events]:
         rec = self.rec
@@ -216,7 +212,7 @@ class _ChunkSink:
         while done < n:
             if self.filled == self.capacity:  # only below max_events: grow
                 self.capacity = min(self.max_events, 2 * self.capacity)
-                grown = self._new(self.capacity)
+                grown = event_columns(self.capacity)
                 for new, old in zip(grown, self.columns, strict=True):
                     new[:self.filled] = old[:self.filled]
                 self.columns = grown
@@ -241,7 +237,7 @@ class _ChunkSink:
             done += take
             if self.filled == self.max_events:
                 yield Events(*self.columns, rec.sensor_size, rec.camera)
-                self.columns, self.filled = self._new(self.capacity), 0
+                self.columns, self.filled = event_columns(self.capacity), 0
 
     def flush(self) -> Iterator[Events]:
         if self.filled:
@@ -265,7 +261,7 @@ def _dv_processing_chunks(rec: Aedat4Recording, max_events: int) -> Iterator[Eve
     except (RuntimeError, ValueError, OSError) as exc:
         raise FormatError(rec.path, f"not a readable AEDAT 4.0 file: {_one_line(exc)}") from None
     rec._last_t = None
-    out = _new_block(max_events)
+    out = event_columns(max_events)
     filled = 0
     while True:
         try:
@@ -286,13 +282,9 @@ def _dv_processing_chunks(rec: Aedat4Recording, max_events: int) -> Iterator[Eve
             done += take
             if filled == max_events:
                 yield rec._events(*out)
-                out, filled = _new_block(max_events), 0
+                out, filled = event_columns(max_events), 0
     if filled:
         yield rec._events(*(f[:filled] for f in out))
-
-
-def _new_block(n: int) -> tuple[np.ndarray, ...]:
-    return np.empty(n, np.int64), np.empty(n, np.int16), np.empty(n, np.int16), np.empty(n, np.uint8)
 
 
 def _one_line(exc: BaseException) -> str:

@@ -43,6 +43,12 @@ def parse_size_line(path: str | os.PathLike, value: str) -> tuple[int, int]:
     return int(match[1]), int(match[2])
 
 
+def event_columns(n: int) -> list[np.ndarray]:
+    """Empty ``t, x, y, p`` columns for ``n`` events, in the dtypes of :class:`Events`."""
+    return [np.empty(n, np.int64), np.empty(n, np.int16), np.empty(n, np.int16),
+            np.empty(n, np.uint8)]
+
+
 def new_stats() -> dict[str, int]:
     """The counters every reader fills while it reads."""
     return {"events": 0, "skipped_non_polarity": 0, "skipped_external": 0,

@@ -20,7 +20,7 @@ import numpy as np
 from evgrasp.errors import FormatError
 from evgrasp.events import EVENT_DTYPE, Events
 from evgrasp.io._kernels import copy_check_fields
-from evgrasp.io.base import Recording
+from evgrasp.io.base import Recording, event_columns
 
 MAGIC = b"\x93NUMPY"
 #: reserved header size of our writer (room for any 20-digit event count), a multiple of 64
@@ -101,9 +101,7 @@ class NpyRecording(Recording):
         self.stats["sensor_size_inferred"] = int(self._inferred)
         width, height = self.sensor_size
         for first, block in self._blocks(max_events):
-            n = len(block)
-            t, x, y = np.empty(n, np.int64), np.empty(n, np.int16), np.empty(n, np.int16)
-            p = np.empty(n, np.uint8)
+            t, x, y, p = event_columns(len(block))
             checks = copy_check_fields(block["t"], block["x"], block["y"], block["p"], width,
                                        height, self._last_t or 0, self._last_t is not None,
                                        t, x, y, p)
