@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import json
 import os
+from collections import deque
 from collections.abc import Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -20,23 +22,74 @@ from typing import Any
 import h5py
 import numpy as np
 
-from evgrasp import __version__
+from evgrasp import __version__, lzf
 from evgrasp.errors import FormatError
 from evgrasp.labels import rect_to_bbox
+from evgrasp.utils import usable_cores
 
 COMPRESSION = "lzf"  # built into h5py: any HDF5 reader with h5py opens the file without plugins
+#: frames compressed ahead of the HDF5 writes, per compressing thread (bounds memory)
+FRAMES_IN_FLIGHT = 16
+
+
+class _LZFChunkWriter:
+    """Writes frames into an lzf dataset, one chunk per frame, compressed on a thread pool.
+
+    HDF5 would compress each chunk itself, serially and under h5py's lock; our compressor
+    (:mod:`evgrasp.lzf`) releases the GIL, so frames compress in parallel with whatever the
+    caller does next, and the finished chunks are written in order with ``write_direct_chunk``.
+    A chunk that does not shrink is stored raw with the filter marked as skipped, as HDF5 does.
+    """
+
+    def __init__(self, ds: h5py.Dataset, threads: int):
+        self._ds = ds
+        self._pool = ThreadPoolExecutor(max(1, threads), thread_name_prefix="lzf")
+        self._limit = FRAMES_IN_FLIGHT * max(1, threads)
+        self._pending: deque[tuple[int, Future]] = deque()
+
+    def write(self, first: int, frames: np.ndarray) -> None:
+        for j, frame in enumerate(frames):
+            self._pending.append((first + j, self._pool.submit(_compress_frame, frame)))
+            while len(self._pending) > self._limit:
+                self._write_next()
+
+    def _write_next(self) -> None:
+        index, fut = self._pending.popleft()
+        data, mask = fut.result()
+        self._ds.id.write_direct_chunk((index, 0, 0, 0), data, filter_mask=mask)
+
+    def flush(self) -> None:
+        while self._pending:
+            self._write_next()
+
+    def close(self, discard: bool = False) -> None:
+        if discard:
+            for _, fut in self._pending:
+                fut.cancel()
+            self._pending.clear()
+        self._pool.shutdown(wait=True)
+
+
+def _compress_frame(frame: np.ndarray) -> tuple[bytes, int]:
+    raw = np.ascontiguousarray(frame).reshape(-1)
+    dst = np.empty(max(raw.size - 1, 0), np.uint8)
+    size = lzf.compress_into(raw, dst, np.empty(1 << lzf.HLOG, np.int64))
+    return (dst[:size].tobytes(), 0) if size else (raw.tobytes(), 1)
 
 
 class FramesWriter:
     """Append frames with their labels to a new frames file; call :meth:`close` to finish.
 
     Class names are mapped to ids in the order of ``classes`` (if given) and then of first
-    appearance. Write to a temporary path (see :func:`evgrasp.utils.atomic_output`).
+    appearance. Write to a temporary path (see :func:`evgrasp.utils.atomic_output`). With lzf
+    compression (the default) frames are compressed on ``threads`` threads (default: the
+    usable cores) while the caller goes on.
     """
 
     def __init__(self, path: str | os.PathLike, channels: Sequence[str], sensor_size: tuple[int, int],
                  frame_size: tuple[int, int] | None = None, classes: Sequence[str] = (),
-                 attrs: dict[str, Any] | None = None, compression: str | None = COMPRESSION):
+                 attrs: dict[str, Any] | None = None, compression: str | None = COMPRESSION,
+                 threads: int | None = None):
         self.path = Path(path)
         self.channels = list(channels)
         self.sensor_size = (int(sensor_size[0]), int(sensor_size[1]))
@@ -49,6 +102,8 @@ class FramesWriter:
         c = len(self.channels)
         self._frames = self._f.create_dataset("frames", (0, c, h, w), np.uint8, maxshape=(None, c, h, w),
                                               chunks=(1, c, h, w), compression=compression)
+        self._chunks = (_LZFChunkWriter(self._frames, threads or usable_cores())
+                        if compression == "lzf" else None)
         mk = self._f.create_dataset
         self._t0 = mk("t_start_us", (0,), np.int64, maxshape=(None,), chunks=(4096,))
         self._t1 = mk("t_end_us", (0,), np.int64, maxshape=(None,), chunks=(4096,))
@@ -78,12 +133,19 @@ class FramesWriter:
 
     def append(self, frames: np.ndarray, t_start_us: np.ndarray, t_end_us: np.ndarray,
                class_names: Sequence[str | None] | None = None,
-               grasps: Sequence[np.ndarray] | None = None, recording: int = 0) -> None:
+               grasps: Sequence[np.ndarray] | None = None, recording: int = 0,
+               copy: bool = True) -> None:
         """Append n frames (n, C, H, W) with their windows and, optionally, labels.
 
-        ``grasps[i]`` holds frame i's (K, 4, 2) rectangles (K = 0 when it has none).
+        ``grasps[i]`` holds frame i's (K, 4, 2) rectangles (K = 0 when it has none). With
+        ``copy=False`` the frames are compressed later, on another thread, from the array
+        passed: only for arrays that nobody modifies afterwards.
         """
-        frames = np.asarray(frames, np.uint8)
+        later = copy and self._chunks is not None  # read later, on another thread
+        frames = np.array(frames, np.uint8, copy=True if later else None)
+        if frames.ndim != 4 or frames.shape[1:] != self._frames.shape[1:]:
+            raise ValueError(f"frames of shape {frames.shape[1:]} appended to a file of "
+                             f"{self._frames.shape[1:]} frames")
         n = len(frames)
         if n == 0:
             return
@@ -101,7 +163,12 @@ class FramesWriter:
                 g = g[:0]
             self._offsets.append(self._offsets[-1] + len(g))
         k = len(self)
-        for ds, val in ((self._frames, frames), (self._t0, t_start_us), (self._t1, t_end_us),
+        self._frames.resize(k + n, axis=0)
+        if self._chunks is not None:
+            self._chunks.write(k, frames)
+        else:
+            self._frames[k:] = frames
+        for ds, val in ((self._t0, t_start_us), (self._t1, t_end_us),
                         (self._rec, np.full(n, recording, np.int32)), (self._cls, ids), (self._bbox, bbox)):
             ds.resize(k + n, axis=0)
             ds[k:] = val
@@ -114,6 +181,11 @@ class FramesWriter:
     def close(self) -> None:
         if not self._f.id.valid:
             return
+        if self._chunks is not None:
+            try:
+                self._chunks.flush()
+            finally:
+                self._chunks.close()
         self._f["labels"].create_dataset("grasp_offsets", data=np.asarray(self._offsets, np.int64))
         a = self._f.attrs
         a["channels"] = self.channels
@@ -132,6 +204,8 @@ class FramesWriter:
         if exc[0] is None:
             self.close()
         else:
+            if self._chunks is not None:
+                self._chunks.close(discard=True)
             self._f.close()
 
 

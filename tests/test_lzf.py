@@ -1,0 +1,118 @@
+"""The Numba LZF codec: its output is read by h5py's built-in lzf filter and by a plain reference."""
+
+from __future__ import annotations
+
+import h5py
+import numpy as np
+import pytest
+
+from evgrasp import lzf
+from evgrasp.framesfile import FramesWriter
+
+
+def reference_decompress(data: bytes) -> bytes:
+    """liblzf's format, decoded byte by byte in plain Python."""
+    out = bytearray()
+    i = 0
+    while i < len(data):
+        c = data[i]
+        i += 1
+        if c < 32:
+            out += data[i:i + c + 1]
+            i += c + 1
+        else:
+            length = c >> 5
+            if length == 7:
+                length += data[i]
+                i += 1
+            ref = len(out) - ((c & 0x1F) << 8) - 1 - data[i]
+            i += 1
+            assert ref >= 0
+            for k in range(length + 2):
+                out.append(out[ref + k])
+    return bytes(out)
+
+
+def _cases() -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(0)
+    sparse = np.where(rng.random(270_000) < 0.06, rng.integers(1, 256, 270_000), 0)
+    levels = rng.choice([0, 118, 194, 231], 50_000)  # a dense frequency channel
+    return {
+        "zeros": np.zeros(10_000, np.uint8),
+        "one value, long": np.full(100_000, 7, np.uint8),
+        "sparse frame": sparse.astype(np.uint8),
+        "few levels": levels.astype(np.uint8),
+        "repeats far apart": np.tile(rng.integers(0, 256, 5000), 4).astype(np.uint8),
+        "short": np.full(10, 3, np.uint8),
+        "literal runs of 32": np.tile(np.arange(64, dtype=np.uint8), 40),
+    }
+
+
+@pytest.mark.parametrize("name", list(_cases()))
+def test_round_trip_and_reference(name: str) -> None:
+    data = _cases()[name]
+    packed = lzf.compress(data)
+    assert packed is not None and len(packed) < data.nbytes
+    assert reference_decompress(packed) == data.tobytes()
+    assert lzf.decompress(packed, data.nbytes) == data.tobytes()
+
+
+@pytest.mark.parametrize("data", [b"", b"\x01", b"\x01\x02", np.random.default_rng(1).integers(
+    0, 256, 4096).astype(np.uint8).tobytes()])
+def test_incompressible_gives_none(data: bytes) -> None:
+    assert lzf.compress(data) is None
+
+
+def test_does_not_write_past_a_small_output() -> None:
+    src = np.random.default_rng(2).integers(0, 4, 5000).astype(np.uint8)
+    full = lzf.compress(src)
+    assert full is not None
+    table = np.empty(1 << lzf.HLOG, np.int64)
+    for cap in (2, 10, len(full) - 1):
+        dst = np.full(cap + 16, 0xAB, np.uint8)
+        assert lzf.compress_into(src, dst[:cap], table) == 0
+        assert (dst[cap:] == 0xAB).all()
+
+
+@pytest.mark.parametrize("corrupt", [b"\x05ab", b"\xe0", b"\x20\x05", b"\x00a\x20\x09"])
+def test_corrupt_input_is_an_error(corrupt: bytes) -> None:
+    with pytest.raises(ValueError, match="corrupt LZF"):
+        lzf.decompress(corrupt, 16)
+
+
+def test_h5py_reads_the_frames_writer_chunks(tmp_path) -> None:
+    """FramesWriter compresses on threads; h5py's own lzf filter decodes every chunk, raw
+    (incompressible) chunks included, to the frames appended."""
+    rng = np.random.default_rng(3)
+    frames = np.zeros((40, 3, 26, 34), np.uint8)
+    sparse = rng.random(frames.shape) < 0.05
+    frames[sparse] = rng.integers(1, 256, int(sparse.sum()))
+    frames[5] = rng.integers(0, 256, frames[5].shape)  # incompressible: stored raw
+    frames[6] = 0
+    t = np.arange(40, dtype=np.int64) * 20_000
+    path = tmp_path / "f.h5"
+    with FramesWriter(path, ["frequency", "sae", "lif"], (34, 26), threads=2) as w:
+        for a in range(0, 40, 7):
+            w.append(frames[a:a + 7], t[a:a + 7], t[a:a + 7] + 20_000)
+    with h5py.File(path) as f:
+        ds = f["frames"]
+        assert ds.compression == "lzf" and ds.chunks == (1, 3, 26, 34)
+        np.testing.assert_array_equal(ds[:], frames)
+        assert ds.id.get_chunk_info(5).filter_mask == 1  # the filter skipped, as HDF5 does
+        assert ds.id.get_chunk_info(7).filter_mask == 0
+        assert ds.id.get_chunk_info(7).size < frames[7].nbytes
+
+
+def test_frames_writer_copies_unless_told(tmp_path) -> None:
+    frames = np.ones((2, 1, 4, 4), np.uint8)
+    with FramesWriter(tmp_path / "f.h5", ["frequency"], (4, 4)) as w:
+        w.append(frames, np.zeros(2, np.int64), np.ones(2, np.int64))
+        frames[:] = 9  # changed after append: the file keeps what was appended
+    with h5py.File(tmp_path / "f.h5") as f:
+        assert (f["frames"][:] == 1).all()
+
+
+def test_frames_writer_refuses_a_wrong_shape(tmp_path) -> None:
+    with FramesWriter(tmp_path / "f.h5", ["frequency"], (4, 4)) as w:
+        with pytest.raises(ValueError, match="shape"):
+            w.append(np.zeros((1, 1, 4, 5), np.uint8), np.zeros(1, np.int64), np.ones(1, np.int64))
