@@ -201,3 +201,39 @@ def test_directory_with_unlisted_class_or_mixed_sensors(tmp_path):
     write_recording(data / "b.npy", small, small.sensor_size)
     assert_clean_error(run_cli("encode", data, out, "--jobs", "2"), "b.npy", "320 x 240")
     assert not out.exists()
+
+
+def test_prefetch_keeps_order_errors_and_stops_early() -> None:
+    """The read-ahead thread behind encode: items in order, the reader's error at its place,
+    and a consumer that stops early stops the producer (its cleanup runs)."""
+    from evgrasp.errors import EvgraspError
+    from evgrasp.utils import prefetch
+
+    assert list(prefetch(iter(range(100)), depth=3)) == list(range(100))
+
+    def failing():
+        yield 1
+        yield 2
+        raise EvgraspError("rec.aedat4: byte 99: corrupt packet")
+
+    got = []
+    with pytest.raises(EvgraspError, match="byte 99"):
+        for item in prefetch(failing()):
+            got.append(item)
+    assert got == [1, 2]
+
+    closed = []
+
+    def endless():
+        try:
+            n = 0
+            while True:
+                yield n
+                n += 1
+        finally:
+            closed.append(True)
+
+    gen = prefetch(endless(), depth=2)
+    assert [next(gen) for _ in range(5)] == [0, 1, 2, 3, 4]
+    gen.close()
+    assert closed == [True]

@@ -20,7 +20,7 @@ from evgrasp.encode.stream import StreamEncoder
 from evgrasp.errors import EvgraspError, FormatError
 from evgrasp.framesfile import FramesWriter
 from evgrasp.labels import DEFAULT_TOLERANCE_US, GraspLabels, read_classes_txt, read_labels_csv
-from evgrasp.utils import atomic_output
+from evgrasp.utils import atomic_output, prefetch
 
 #: extensions of the recordings taken from a directory INPUT
 RECORDING_EXTENSIONS = (".aedat", ".aedat3", ".aedat4", ".npy")
@@ -130,7 +130,7 @@ def encode_recording(path: str | os.PathLike, cfg: EncoderConfig,
 
     rec = open_recording(path)
     enc = StreamEncoder(cfg, rec.sensor_size)
-    for chunk in rec.chunks(max_events=chunk_events):
+    for chunk in prefetch(rec.chunks(max_events=chunk_events)):  # read ahead while encoding
         yield from enc.iter_push(chunk)
         if on_events is not None:
             on_events(len(chunk))
@@ -213,7 +213,8 @@ def encode_file(input_path: str | os.PathLike, output_path: str | os.PathLike,
                         n_events, n_late = stop.value
                         break
                     names, grasps = _labels_for(src.labels, te, label_tolerance_us)
-                    writer.append(frames, ts, te, names, grasps, recording=rec_index)
+                    writer.append(frames, ts, te, names, grasps, recording=rec_index,
+                                  copy=False)  # every batch is a new array
                     summary.n_frames += len(frames)
                     summary.n_labelled += sum(n is not None for n in names)
                 summary.n_events += n_events
