@@ -9,8 +9,9 @@ so a stream can be fed in chunks of any size with byte-identical results. Per pi
   processed event is earlier than the end of the window being closed, so ``t_last >= start``
   means the pixel's latest event lies in that window).
 - ``v[p]`` float64: the LIF membrane potential.
-- ``count[s, p]``, ``spikes[s, p]`` int32: events and LIF spikes of the window in slot ``s``
-  (window k lives in slot ``k % n_slots``, ``n_slots = ceil(window / stride)``);
+- ``count[s, p]`` int64: events (low 32 bits) and LIF spikes (high 32 bits) of the window in
+  slot ``s`` (window k lives in slot ``k % n_slots``, ``n_slots = ceil(window / stride)``);
+  one word, so an event updates both with one add;
   ``touched[s, :n_touched[s]]`` lists the pixels with events in that window, so closing a
   sparse window costs its events, not the sensor's size.
 - ``state``: int64 ``[t0, next window to close, watermark, late events]``,
@@ -34,6 +35,9 @@ T_NEVER = -(1 << 62)
 S_T0, S_NEXT, S_WATERMARK, S_LATE = range(4)
 #: SAE lookup tables are used up to this window length (us); longer windows compute directly
 SAE_LUT_MAX = 1 << 20
+#: ``count`` word: events in the low 32 bits, LIF spikes in the high 32 bits
+SPIKE = 1 << 32
+COUNT_MASK = SPIKE - 1
 
 
 def tanh_lut() -> np.ndarray:
@@ -51,7 +55,7 @@ def sae_lut(window_us: int) -> np.ndarray:
 
 
 @nb.njit(cache=True, nogil=True)
-def _close_window(slot, w_start, window, n_touched, touched, t_last, count, spikes, out_frame,
+def _close_window(slot, w_start, window, n_touched, touched, t_last, count, out_frame,
                   ch_freq, ch_sae, ch_lif, lut_tanh, lut_sae):
     """Write one window's channels into ``out_frame`` (C, P) and clear its slot.
 
@@ -63,7 +67,6 @@ def _close_window(slot, w_start, window, n_touched, touched, t_last, count, spik
         return
     n_pix = t_last.shape[0]
     c = count[slot]
-    sp = spikes[slot]
     use_lut = lut_sae.shape[0] == window
     if n_touched * 4 > n_pix:
         n_visit = n_pix
@@ -76,14 +79,14 @@ def _close_window(slot, w_start, window, n_touched, touched, t_last, count, spik
                 continue
         else:
             p = touched[slot, j]
-        if ch_freq >= 0:
-            n = c[p]
-            out_frame[ch_freq, p] = lut_tanh[n if n < 255 else 255]
+        word = c[p]
         c[p] = 0
+        if ch_freq >= 0:
+            n = word & COUNT_MASK
+            out_frame[ch_freq, p] = lut_tanh[n if n < 255 else 255]
         if ch_lif >= 0:
-            n = sp[p]
+            n = word >> 32
             out_frame[ch_lif, p] = lut_tanh[n if n < 255 else 255]
-            sp[p] = 0
         if ch_sae >= 0:
             d = t_last[p] - w_start  # in [0, window): the pixel's latest event is in the window
             if use_lut:
@@ -93,7 +96,7 @@ def _close_window(slot, w_start, window, n_touched, touched, t_last, count, spik
 
 
 @nb.njit(cache=True, nogil=True)
-def encode_chunk(t, x, y, start, stop_t, state, t_last, v, count, spikes, touched, n_touched,
+def encode_chunk(t, x, y, start, stop_t, state, t_last, v, count, touched, n_touched,
                  out, out_t_start, width, height, window, stride,
                  ch_freq, ch_sae, ch_lif, leak_per_us, weight, threshold, radius,
                  lut_tanh, lut_sae):
@@ -116,7 +119,6 @@ def encode_chunk(t, x, y, start, stop_t, state, t_last, v, count, spikes, touche
     n_out = 0
     n_ev = t.shape[0]
     count0 = count[0]
-    spikes0 = spikes[0]
     touched0 = touched[0]
     nt0 = n_touched[0]
     w_end = ws0 + window
@@ -132,7 +134,7 @@ def encode_chunk(t, x, y, start, stop_t, state, t_last, v, count, spikes, touche
                     state[S_LATE] = late
                     return i, n_out
                 _close_window(slot0, ws0, window, n_touched[slot0], touched, t_last, count,
-                              spikes, out[n_out], ch_freq, ch_sae, ch_lif, lut_tanh, lut_sae)
+                              out[n_out], ch_freq, ch_sae, ch_lif, lut_tanh, lut_sae)
                 n_touched[slot0] = 0
                 out_t_start[n_out] = ws0
                 n_out += 1
@@ -147,9 +149,11 @@ def encode_chunk(t, x, y, start, stop_t, state, t_last, v, count, spikes, touche
             continue
         late += ti < wm
         wm = max(wm, ti)
-        p = np.int64(y[i]) * width + np.int64(x[i])
+        xi = np.int64(x[i])
+        yi = np.int64(y[i])
+        p = yi * width + xi
         tl = t_last[p]
-        spike = False
+        inc = 1  # added to the pixel's count word: one event, and SPIKE more for a spike
         if do_lif:
             vp = v[p]
             if ti > tl:
@@ -157,15 +161,20 @@ def encode_chunk(t, x, y, start, stop_t, state, t_last, v, count, spikes, touche
                 vp = vp if vp > 0.0 else 0.0
             vp += weight
             if vp > threshold:
-                spike = True
-                xi = np.int64(x[i])
-                yi = np.int64(y[i])
-                x_lo = max(xi - radius, 0)
-                x_hi = min(xi + radius + 1, width)
-                for yy in range(max(yi - radius, 0), min(yi + radius + 1, height)):
-                    row = yy * width
-                    for xx in range(x_lo, x_hi):
-                        v[row + xx] = 0.0
+                inc += SPIKE
+                if radius == 2 and 2 <= xi < width - 2 and 2 <= yi < height - 2:
+                    row = p - 2 * width - 2  # the default 5 x 5 square, unclipped: fixed loops
+                    for _ in range(5):
+                        for dx in range(5):
+                            v[row + dx] = 0.0
+                        row += width
+                else:
+                    x_lo = max(xi - radius, 0)
+                    x_hi = min(xi + radius + 1, width)
+                    for yy in range(max(yi - radius, 0), min(yi + radius + 1, height)):
+                        row = yy * width
+                        for xx in range(x_lo, x_hi):
+                            v[row + xx] = 0.0
             else:
                 v[p] = vp
         t_last[p] = max(tl, ti)
@@ -175,9 +184,7 @@ def encode_chunk(t, x, y, start, stop_t, state, t_last, v, count, spikes, touche
                 c = count0[p]
                 touched0[nt0] = p  # kept only if this is the pixel's first event (branchless)
                 nt0 += c == 0
-                count0[p] = c + 1
-                if spike:
-                    spikes0[p] += 1
+                count0[p] = c + inc
         else:
             ws = ws0
             s = slot0
@@ -189,9 +196,7 @@ def encode_chunk(t, x, y, start, stop_t, state, t_last, v, count, spikes, touche
                     nt = n_touched[s]
                     touched[s, nt] = p
                     n_touched[s] = nt + (c == 0)
-                    count[s, p] = c + 1
-                    if spike:
-                        spikes[s, p] += 1
+                    count[s, p] = c + inc
                 ws += stride
                 s += 1
                 if s == n_slots:
@@ -199,7 +204,7 @@ def encode_chunk(t, x, y, start, stop_t, state, t_last, v, count, spikes, touche
     if n_slots == 1:
         n_touched[0] = nt0
     while ws0 < stop_t and n_out < cap:
-        _close_window(slot0, ws0, window, n_touched[slot0], touched, t_last, count, spikes,
+        _close_window(slot0, ws0, window, n_touched[slot0], touched, t_last, count,
                       out[n_out], ch_freq, ch_sae, ch_lif, lut_tanh, lut_sae)
         n_touched[slot0] = 0
         out_t_start[n_out] = ws0

@@ -41,8 +41,7 @@ class StreamEncoder:
             self._start_at(int(cfg.t0_us))
         self._t_last = np.full(n_pix, kernels.T_NEVER, np.int64)
         self._v = np.zeros(n_pix, np.float64)
-        self._count = np.zeros((n_slots, n_pix), np.int32)
-        self._spikes = np.zeros((n_slots, n_pix if self._ch[2] >= 0 else 1), np.int32)
+        self._count = np.zeros((n_slots, n_pix), np.int64)
         self._touched = np.zeros((n_slots, n_pix + 1), np.int32)
         self._n_touched = np.zeros(n_slots, np.int64)
         self._lut_tanh = kernels.tanh_lut()
@@ -93,7 +92,7 @@ class StreamEncoder:
             out_t = np.empty(cap, np.int64)
             start, n_out = kernels.encode_chunk(
                 t, x, y, start, stop_t, self._state, self._t_last, self._v, self._count,
-                self._spikes, self._touched, self._n_touched, out, out_t, w, h, cfg.window_us, cfg.stride_us,
+                self._touched, self._n_touched, out, out_t, w, h, cfg.window_us, cfg.stride_us,
                 *self._ch, self._leak_per_us, cfg.lif_weight, cfg.lif_threshold,
                 cfg.lif_reset_radius, self._lut_tanh, self._lut_sae)
             if n_out:
