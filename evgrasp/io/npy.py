@@ -13,6 +13,7 @@ import ast
 import json
 import os
 from collections.abc import Iterable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -77,19 +78,31 @@ class NpyRecording(Recording):
         self._inferred = inferred
 
     def _blocks(self, max_events: int) -> Iterator[tuple[int, np.ndarray]]:
-        """(index of the first record, block of records) over the intact records; the block
-        is one buffer reused from block to block (``readinto``: no new memory per block)."""
-        buffer = np.empty(min(max_events, max(self.n_whole, 1)), self.dtype)
-        with open(self.path, "rb") as f:
+        """(index of the first record, block of records) over the intact records.
+
+        Two buffers, reused (``readinto``: no new memory per block): a reader thread fills
+        the next one while the consumer works on the block it was given, which stays valid
+        until it asks for the next.
+        """
+        size = min(max_events, max(self.n_whole, 1))
+        buffers = (np.empty(size, self.dtype), np.empty(size, self.dtype))
+        itemsize = self.dtype.itemsize
+        with open(self.path, "rb") as f, ThreadPoolExecutor(1, "npy-read") as pool:
             f.seek(self.data_offset)
-            done = 0
-            while done < self.n_whole:
-                n = min(len(buffer), self.n_whole - done)
-                got = f.readinto(memoryview(buffer[:n]).cast("B")) // self.dtype.itemsize
+
+            def fill(k: int, first: int) -> int:
+                n = min(size, self.n_whole - first)
+                return f.readinto(memoryview(buffers[k][:n]).cast("B")) // itemsize if n > 0 else 0
+
+            done, k = 0, 0
+            pending = pool.submit(fill, 0, 0)
+            while True:
+                got = pending.result()
                 if not got:
-                    break
-                yield done, buffer[:got]
-                done += got
+                    return
+                pending = pool.submit(fill, 1 - k, done + got)
+                yield done, buffers[k][:got]
+                done, k = done + got, 1 - k
 
     def _infer_size(self, path: Path) -> tuple[int, int]:
         width = height = 0
