@@ -61,6 +61,24 @@ def test_predictor_matches_the_training_pipeline(infer_data):
     np.testing.assert_allclose(preds.box, out["box"].numpy() * [346, 260, 346, 260], atol=1e-3)
 
 
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_bf16_agrees_with_fp32(infer_data, channels_last):
+    """The bf16 path (weights cast once, not autocast) runs in bf16 and stays close to fp32."""
+    with h5py.File(infer_data["frames"]) as f:
+        frames = f["frames"][:16]
+    fp32 = Predictor.from_checkpoint(infer_data["ckpt"])
+    bf16 = Predictor.from_checkpoint(infer_data["ckpt"], precision="bf16",
+                                     channels_last=channels_last)
+    assert all(p.dtype == torch.bfloat16 for p in bf16.backend.net.parameters())
+    a, b = fp32.predict_frames(frames), bf16.predict_frames(frames)
+    assert b.box.dtype == a.box.dtype
+    clear = a.prob > 0.9  # bf16 may only flip a class where fp32 itself hesitates
+    np.testing.assert_array_equal(a.class_id[clear], b.class_id[clear])
+    np.testing.assert_allclose(b.prob, a.prob, atol=0.05)
+    np.testing.assert_allclose(b.box, a.box, atol=0.03 * 346)
+    assert not np.array_equal(a.box, b.box)  # it did run in another precision
+
+
 def test_predict_events_equals_the_frames_file_made_with_the_same_settings(infer_data):
     """A raw recording is encoded with the checkpoint's encoder settings (stride 5 ms here)."""
     p = Predictor.from_checkpoint(infer_data["ckpt"])

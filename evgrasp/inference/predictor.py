@@ -34,7 +34,13 @@ BOX_COLUMNS = ("x_min", "y_min", "x_max", "y_max")
 
 
 class TorchBackend:
-    """PyTorch eager inference: fp32, or bf16 autocast; optionally channels-last memory format."""
+    """PyTorch eager inference: fp32, or bf16; optionally channels-last memory format.
+
+    bf16 casts the weights once (``net.to(torch.bfloat16)``) instead of running under
+    autocast, which re-casts every fp32 weight on every call: at batch 1 the dense layers'
+    60 MB of fp32 weights at 224 x 224 made that cast cost more than the bf16 compute saved
+    (BENCHMARKS.md). Outputs are returned as float32.
+    """
 
     def __init__(self, net: nn.Module, precision: str = "fp32", channels_last: bool = False):
         if precision not in ("fp32", "bf16"):
@@ -43,18 +49,18 @@ class TorchBackend:
         import torch
 
         self._torch = torch
-        self.net = net.eval()
+        self._dtype = torch.bfloat16 if precision == "bf16" else torch.float32
+        self.net = net.eval().to(self._dtype)
         if channels_last:
             self.net = self.net.to(memory_format=torch.channels_last)
         self.name = f"torch-{precision}" + ("-channels-last" if channels_last else "")
 
     def __call__(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         torch = self._torch
-        t = torch.from_numpy(np.ascontiguousarray(x, np.float32))
+        t = torch.from_numpy(np.ascontiguousarray(x, np.float32)).to(self._dtype)
         if self.channels_last:
             t = t.contiguous(memory_format=torch.channels_last)
-        with torch.inference_mode(), torch.autocast("cpu", torch.bfloat16,
-                                                    enabled=self.precision == "bf16"):
+        with torch.inference_mode():
             logits, box = self.net(t)
         return logits.float().numpy(), box.float().numpy()
 
