@@ -22,7 +22,7 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from evgrasp.encode import EncoderConfig, encode_events  # noqa: E402
+from evgrasp.encode import EncoderConfig, StreamEncoder, encode_events  # noqa: E402
 from evgrasp.events import Events  # noqa: E402
 from evgrasp.io import read_events, write_recording  # noqa: E402
 
@@ -69,9 +69,19 @@ def best_of(fn, repeat: int) -> float:
 
 
 def bench_ours(ev: Events, channels: tuple[str, ...], repeat: int) -> float:
+    """The fused kernel as `evgrasp encode` drives it: StreamEncoder hands out the frames in
+    batches of at most 64 (a new array each), which are dropped here."""
     cfg = EncoderConfig(channels=channels)
     encode_events(ev[:1000], cfg)  # compile / load the cache outside the timing
-    return len(ev) / best_of(lambda: encode_events(ev, cfg), repeat)
+
+    def run() -> None:
+        enc = StreamEncoder(cfg, ev.sensor_size)
+        for _ in enc.iter_push(ev):
+            pass
+        for _ in enc.iter_flush():
+            pass
+
+    return len(ev) / best_of(run, repeat)
 
 
 def bench_tonic(ev: Events, slice_us: int = 1_000_000) -> float:
@@ -126,17 +136,21 @@ _RUN_CLI = ("import sys; from evgrasp.cli import main; rc = main(sys.argv[1:]); 
             "print(int(hwm.split()[1]) // 1024, file=sys.stderr); sys.exit(rc)")
 
 
-def bench_command(path: Path, n_events: int, repeat: int) -> tuple[float, float, float]:
-    """Whole `evgrasp encode` (start-up + read + encode + write): events per CPU second,
-    events per wall-clock second and peak RSS (MiB)."""
+def bench_command(path: Path, n_events: int, repeat: int,
+                  cpus: set[int] | None = None) -> tuple[float, float, float]:
+    """Whole `evgrasp encode` (start-up + read + encode + write) on ``cpus`` (default: this
+    process's): events per CPU second, events per wall-clock second and peak RSS (MiB)."""
     best_cpu, best_wall, peak = float("inf"), float("inf"), 0.0
+    cpus = cpus or os.sched_getaffinity(0)
+    env = {**os.environ, "NUMBA_NUM_THREADS": str(len(cpus))}
     with tempfile.TemporaryDirectory(dir=path.parent) as tmp:
         out = Path(tmp) / "frames.h5"
         for _ in range(repeat):
             before = resource.getrusage(resource.RUSAGE_CHILDREN)
             t0 = time.perf_counter()
             proc = subprocess.run([sys.executable, "-c", _RUN_CLI, "encode", str(path), str(out),
-                                   "--force", "--quiet"], capture_output=True, text=True)
+                                   "--force", "--quiet"], capture_output=True, text=True, env=env,
+                                  preexec_fn=lambda: os.sched_setaffinity(0, cpus))
             best_wall = min(best_wall, time.perf_counter() - t0)
             after = resource.getrusage(resource.RUSAGE_CHILDREN)
             cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
@@ -152,9 +166,16 @@ def main() -> None:
     parser.add_argument("--events", type=int, default=20_000_000)
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--skip-peers", action="store_true")
+    parser.add_argument("--command-cpus", type=int, default=os.cpu_count(),
+                        help="CPUs of the second `evgrasp encode` run (the first gets this "
+                             "process's, one under taskset -c 0)")
     args = parser.parse_args()
     rows = []
+    more = set(range(min(args.command_cpus, os.cpu_count() or 1)))
     with tempfile.TemporaryDirectory() as tmp:
+        tiny = Path(tmp) / "tiny.aedat4"
+        write_recording(tiny, uniform_random(1000), (346, 260), "bench")
+        start_up = 1000 / bench_command(tiny, 1000, args.repeat)[1]
         for name, ev in (("DAVIS346 recording tiled", tiled_real(args.events)),
                          ("uniform random 346 x 260", uniform_random(args.events))):
             n = len(ev)
@@ -166,6 +187,10 @@ def main() -> None:
             rate, wall_rate, peak = bench_command(path, n, args.repeat)
             row["`evgrasp encode` from AEDAT 4.0, per CPU second"] = rate
             row["`evgrasp encode` from AEDAT 4.0, wall clock"] = wall_rate
+            row["the same after start-up (wall clock less the start-up)"] = n / (n / wall_rate - start_up)
+            _, more_wall, _ = bench_command(path, n, args.repeat, more)
+            row[f"`evgrasp encode` on {len(more)} cores, wall clock"] = more_wall
+            row[f"the same on {len(more)} cores after start-up"] = n / (n / more_wall - start_up)
             half = Path(tmp) / "half.aedat4"
             write_recording(half, ev[: n // 2], ev.sensor_size, "bench")
             row["peak RSS full / half file (MiB)"] = f"{peak:.0f} / {bench_command(half, n // 2, 1)[2]:.0f}"
@@ -178,7 +203,8 @@ def main() -> None:
     load = os.getloadavg()[0]
     print(f"Machine: {cpu_model()}, {os.cpu_count()} cores ({affinity} usable by this run), "
           f"Python {platform.python_version()}, NUMBA_NUM_THREADS={os.environ['NUMBA_NUM_THREADS']}, "
-          f"load average at the end {load:.1f}. Rates in M events per CPU second unless noted.\n")
+          f"load average at the end {load:.1f}. Rates in M events per CPU second unless noted. "
+          f"Start-up of `evgrasp encode` (a 1,000-event file, wall clock): {start_up:.2f} s.\n")
     cols = list(rows[0])
     print("| what | " + " | ".join(r["workload"] for r in rows) + " |")
     print("|---|" + "---|" * len(rows))
