@@ -1,4 +1,4 @@
-# The demo's transfer step: small and fast on a 2-core CPU, like configs/demo.yaml (96 x 96, bf16,
+# The demo's transfer step: small and fast on a 2-core CPU, like configs/demo.yaml (64 x 64, bf16,
 # batch 16). Stack it on the transfer config; the source is the demo's source-stage checkpoint:
 #   evgrasp fit --stage transfer --config configs/transfer.yaml --config configs/demo_transfer.yaml \
 #       --transfer.source runs/demo/version_0/checkpoints/best.ckpt --data.frames NEURO.h5
@@ -17,7 +17,7 @@ trainer:
     - class_path: pytorch_lightning.loggers.TensorBoardLogger
       init_args: {save_dir: runs/demo, name: transfer}
 model:
-  input_size: [96, 96]      # must be the demo source's (configs/demo.yaml)
+  input_size: [64, 64]      # must be the demo source's (configs/demo.yaml)
   channels_last: true
 data:
   batch_size: 16
