@@ -53,6 +53,12 @@ class _LZFChunkWriter:
             while len(self._pending) > self._limit:
                 self._write_next()
 
+    def write_compressed(self, first: int, chunks: Sequence[tuple[bytes, int]]) -> None:
+        """Write chunks compressed elsewhere (``(bytes, filter_mask)``), after the pending ones."""
+        self.flush()
+        for j, (data, mask) in enumerate(chunks):
+            self._ds.id.write_direct_chunk((first + j, 0, 0, 0), data, filter_mask=mask)
+
     def _write_next(self) -> None:
         index, fut = self._pending.popleft()
         data, mask = fut.result()
@@ -68,6 +74,16 @@ class _LZFChunkWriter:
                 fut.cancel()
             self._pending.clear()
         self._pool.shutdown(wait=True)
+
+
+def read_compressed(ds: h5py.Dataset, start: int, stop: int) -> list[tuple[bytes, int]]:
+    """Frames ``start..stop`` of a one-frame-per-chunk dataset as stored: ``(bytes,
+    filter_mask)`` each, for :meth:`FramesWriter.append_compressed` (no decompression)."""
+    out = []
+    for i in range(start, stop):
+        mask, data = ds.id.read_direct_chunk((i, 0, 0, 0))
+        out.append((bytes(data), int(mask)))
+    return out
 
 
 def _compress_frame(frame: np.ndarray) -> tuple[bytes, int]:
@@ -143,12 +159,39 @@ class FramesWriter:
         """
         later = copy and self._chunks is not None  # read later, on another thread
         frames = np.array(frames, np.uint8, copy=True if later else None)
-        if frames.ndim != 4 or frames.shape[1:] != self._frames.shape[1:]:
-            raise ValueError(f"frames of shape {frames.shape[1:]} appended to a file of "
-                             f"{self._frames.shape[1:]} frames")
         n = len(frames)
         if n == 0:
             return
+        if frames.ndim != 4 or frames.shape[1:] != self._frames.shape[1:]:
+            raise ValueError(f"frames of shape {frames.shape[1:]} appended to a file of "
+                             f"{self._frames.shape[1:]} frames")
+        k = len(self)
+        self._frames.resize(k + n, axis=0)
+        if self._chunks is not None:
+            self._chunks.write(k, frames)
+        else:
+            self._frames[k:] = frames
+        self._append_rows(n, t_start_us, t_end_us, class_names, grasps, recording)
+
+    def append_compressed(self, chunks: Sequence[tuple[bytes, int]], t_start_us: np.ndarray,
+                          t_end_us: np.ndarray, class_names: Sequence[str | None] | None = None,
+                          grasps: Sequence[np.ndarray] | None = None, recording: int = 0) -> None:
+        """Like :meth:`append`, for frames already lzf-compressed in this file's frame shape
+        (from :func:`read_compressed`): the chunks are copied as they are."""
+        if self._chunks is None:
+            raise ValueError("append_compressed needs a file with lzf compression")
+        n = len(chunks)
+        if n == 0:
+            return
+        k = len(self)
+        self._frames.resize(k + n, axis=0)
+        self._chunks.write_compressed(k, chunks)
+        self._append_rows(n, t_start_us, t_end_us, class_names, grasps, recording)
+
+    def _append_rows(self, n: int, t_start_us: np.ndarray, t_end_us: np.ndarray,
+                     class_names: Sequence[str | None] | None,
+                     grasps: Sequence[np.ndarray] | None, recording: int) -> None:
+        """The per-frame rows (windows, recording, labels) of the ``n`` frames just added."""
         class_names = list(class_names) if class_names is not None else [None] * n
         grasps = list(grasps) if grasps is not None else [np.zeros((0, 4, 2), np.float32)] * n
         ids = np.array([self.class_id(c) for c in class_names], np.int32)
@@ -162,12 +205,7 @@ class FramesWriter:
             else:
                 g = g[:0]
             self._offsets.append(self._offsets[-1] + len(g))
-        k = len(self)
-        self._frames.resize(k + n, axis=0)
-        if self._chunks is not None:
-            self._chunks.write(k, frames)
-        else:
-            self._frames[k:] = frames
+        k = self._t0.shape[0]
         for ds, val in ((self._t0, t_start_us), (self._t1, t_end_us),
                         (self._rec, np.full(n, recording, np.int32)), (self._cls, ids), (self._bbox, bbox)):
             ds.resize(k + n, axis=0)
@@ -204,9 +242,13 @@ class FramesWriter:
         if exc[0] is None:
             self.close()
         else:
-            if self._chunks is not None:
-                self._chunks.close(discard=True)
-            self._f.close()
+            self.abort()
+
+    def abort(self) -> None:
+        """Stop without finishing the file (pending frames dropped); the caller deletes it."""
+        if self._chunks is not None:
+            self._chunks.close(discard=True)
+        self._f.close()
 
 
 def _str_list(value: Any) -> list[str]:

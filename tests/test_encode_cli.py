@@ -127,6 +127,9 @@ def test_directory_input_in_parallel_is_identical(tmp_path):
         cls = f1["labels/class_id"][:]
         assert sorted(set(cls[rec == 0]) - {-1}) == [0] and sorted(set(cls[rec == 2]) - {-1}) == [1]
         assert (cls[rec == 1] == -1).all()
+        for i in range(0, len(rec), 5):  # workers' chunks are copied compressed, as stored
+            assert f1["frames"].id.read_direct_chunk((i, 0, 0, 0)) == \
+                f3["frames"].id.read_direct_chunk((i, 0, 0, 0))
 
 
 def test_chunk_size_does_not_change_the_output(tmp_path, davis346_aedat4):

@@ -116,3 +116,23 @@ def test_frames_writer_refuses_a_wrong_shape(tmp_path) -> None:
     with FramesWriter(tmp_path / "f.h5", ["frequency"], (4, 4)) as w:
         with pytest.raises(ValueError, match="shape"):
             w.append(np.zeros((1, 1, 4, 5), np.uint8), np.zeros(1, np.int64), np.ones(1, np.int64))
+
+
+def test_compressed_chunks_copy_between_files(tmp_path) -> None:
+    """read_compressed + append_compressed move stored chunks between files unchanged."""
+    from evgrasp.framesfile import read_compressed
+
+    frames = np.zeros((6, 1, 8, 8), np.uint8)
+    frames[:, 0, 2, 3] = np.arange(6) + 1
+    t = np.arange(6, dtype=np.int64)
+    with FramesWriter(tmp_path / "a.h5", ["frequency"], (8, 8)) as w:
+        w.append(frames, t, t + 1)
+    with h5py.File(tmp_path / "a.h5") as f, FramesWriter(tmp_path / "b.h5", ["frequency"],
+                                                        (8, 8)) as w:
+        w.append(frames[:2], t[:2], t[:2] + 1)
+        w.append_compressed(read_compressed(f["frames"], 2, 6), t[2:], t[2:] + 1)
+    with h5py.File(tmp_path / "b.h5") as f:
+        np.testing.assert_array_equal(f["frames"][:], frames)
+    with FramesWriter(tmp_path / "c.h5", ["frequency"], (8, 8), compression=None) as w:
+        with pytest.raises(ValueError, match="lzf"):
+            w.append_compressed([(b"x", 0)], t[:1], t[:1] + 1)

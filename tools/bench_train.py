@@ -6,7 +6,7 @@ the channels-last memory layout, at the demo's input size and at 224 x 224; then
 GraspDataModule's train loader (default workers) delivers frames read from an HDF5 file of
 346 x 260 frames, next to the fp32 training rate at the same size.
 
-    .venv/bin/python tools/bench_train.py [--sizes 96 224] [--batch 16] [--steps 8]
+    .venv/bin/python tools/bench_train.py [--sizes 64 224] [--batch 16] [--steps 8]
 """
 
 from __future__ import annotations
@@ -81,7 +81,8 @@ def load_rate(path: Path, size: int, batch: int, n_batches: int,
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sizes", type=int, nargs="+", default=[96, 224])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[64, 224],
+                    help="square input sizes (default: the demo's 64 and the paper's 224)")
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--steps", type=int, default=8)
     ap.add_argument("--repeat", type=int, default=3,

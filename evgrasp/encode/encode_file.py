@@ -18,7 +18,7 @@ import numpy as np
 from evgrasp.encode.config import EncoderConfig
 from evgrasp.encode.stream import StreamEncoder
 from evgrasp.errors import EvgraspError, FormatError
-from evgrasp.framesfile import FramesWriter
+from evgrasp.framesfile import FramesWriter, read_compressed
 from evgrasp.labels import DEFAULT_TOLERANCE_US, GraspLabels, read_classes_txt, read_labels_csv
 from evgrasp.utils import atomic_output, prefetch
 
@@ -149,27 +149,27 @@ def _worker(path: str, cfg: EncoderConfig, chunk_events: int, tmp_dir: str,
 
 def _encode_to_part(path: str, cfg: EncoderConfig, chunk_events: int,
                     out: str) -> tuple[str, int, int]:
-    with h5py.File(out, "w") as f:
-        gen = encode_recording(path, cfg, chunk_events)
-        n = 0
-        ds = t0 = None
+    """Frames and window starts of one recording in a temporary file, lzf-compressed here so
+    that the parent copies the compressed chunks as they are."""
+    gen = encode_recording(path, cfg, chunk_events)
+    writer = None
+    try:
         while True:
             try:
-                frames, ts, _ = next(gen)
+                frames, ts, te = next(gen)
             except StopIteration as stop:
                 n_events, n_late = stop.value
                 break
-            if ds is None:
+            if writer is None:
                 _, c, h, w = frames.shape
-                ds = f.create_dataset("frames", (0, c, h, w), np.uint8, maxshape=(None, c, h, w),
-                                      chunks=(1, c, h, w))
-                t0 = f.create_dataset("t_start_us", (0,), np.int64, maxshape=(None,))
-            k = len(frames)
-            ds.resize(n + k, axis=0)
-            ds[n:] = frames
-            t0.resize(n + k, axis=0)
-            t0[n:] = ts
-            n += k
+                writer = FramesWriter(out, cfg.channels, (w, h), threads=1)
+            writer.append(frames, ts, te, copy=False)
+    except BaseException:
+        if writer is not None:
+            writer.abort()
+        raise
+    if writer is not None:
+        writer.close()
     return out, n_events, n_late
 
 
@@ -213,8 +213,11 @@ def encode_file(input_path: str | os.PathLike, output_path: str | os.PathLike,
                         n_events, n_late = stop.value
                         break
                     names, grasps = _labels_for(src.labels, te, label_tolerance_us)
-                    writer.append(frames, ts, te, names, grasps, recording=rec_index,
-                                  copy=False)  # every batch is a new array
+                    if isinstance(frames, list):  # compressed chunks from a worker
+                        writer.append_compressed(frames, ts, te, names, grasps, recording=rec_index)
+                    else:
+                        writer.append(frames, ts, te, names, grasps, recording=rec_index,
+                                      copy=False)  # every batch is a new array
                     summary.n_frames += len(frames)
                     summary.n_labelled += sum(n is not None for n in names)
                 summary.n_events += n_events
@@ -259,12 +262,13 @@ def _encoded(sources: list[_Source], cfg: EncoderConfig, jobs: int, chunk_events
 
 
 def _read_back(part: str, window_us: int, n_events: int, n_late: int) -> Iterator:
-    with h5py.File(part, "r") as f:
-        if "frames" in f:
+    """A worker's frames as ``(compressed chunks, t_start, t_end)`` batches."""
+    if os.path.exists(part):
+        with h5py.File(part, "r") as f:
             frames, t_start = f["frames"], f["t_start_us"][:]
             for a in range(0, len(t_start), COPY_BLOCK):
                 ts = t_start[a:a + COPY_BLOCK]
-                yield frames[a:a + len(ts)], ts, ts + window_us
+                yield read_compressed(frames, a, a + len(ts)), ts, ts + window_us
     return n_events, n_late
 
 
