@@ -7,7 +7,7 @@
 # Only the heads train (no backward pass through the frozen shared layers), so an epoch costs
 # less than a source-stage epoch (BENCHMARKS.md).
 trainer:
-  max_epochs: 6
+  max_epochs: 15
   precision: bf16-mixed
   default_root_dir: runs/demo/transfer
   log_every_n_steps: 5
