@@ -149,7 +149,7 @@ def test_memory_cache_serves_the_same_items(toy, augment):
     cached = GraspDataModule([str(toy)], cache=True, **kw)
     for name in ("train", "val", "test"):
         a, b = plain.dataset(name), cached.dataset(name)
-        assert b.images is not None and b.images.shape == (len(a), 24, 32, 3)
+        assert b.images is not None and b.images.shape == (len(a), 3, 24, 32)
         for i in range(len(a)):
             if augment:  # random per item: compare the un-augmented frame
                 assert np.array_equal(a.read_frame(i), b.read_frame(i))

@@ -152,4 +152,7 @@ def test_demo_config_trains_from_memory_with_fused_adam(trained, tmp_path):
     ckpt = torch.load(tmp_path / "ckpt" / "last.ckpt", map_location="cpu", weights_only=False)
     group = ckpt["optimizer_states"][0]["param_groups"][0]
     assert group["fused"] is True and group["lr"] < 1e-3  # one cosine step down from 1e-3
-    assert ckpt["lr_schedulers"][0]["T_max"] == 26
+    import yaml
+
+    cfg = yaml.safe_load(demo.read_text())  # the schedule spans the demo's epochs
+    assert ckpt["lr_schedulers"][0]["T_max"] == cfg["trainer"]["max_epochs"]

@@ -13,14 +13,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import cv2
 import h5py
 import numpy as np
 import torch
 from torch.utils.data import Dataset
 
 from evgrasp.errors import EvgraspError, FormatError
-from evgrasp.framesfile import FramesMeta, read_meta
+from evgrasp.framesfile import FramesMeta, read_meta, resize_frame
 from evgrasp.labels import rect_to_bbox
 
 #: file attributes that describe the dataset, not the encoder
@@ -119,7 +118,7 @@ class FramesDataset(Dataset):
     up to ``max_shift`` of the size (zero fill) are applied to image and boxes alike.
 
     ``images`` (optional, from :func:`load_images`) holds every frame already resized, uint8
-    (n, H, W, C) in the order of ``labels``: items are then served from memory, no HDF5 read or
+    (n, C, H, W) in the order of ``labels``: items are then served from memory, no HDF5 read or
     resize per item.
     """
 
@@ -136,7 +135,7 @@ class FramesDataset(Dataset):
         self._handles: dict[int, h5py.File] = {}
         self._pid: int | None = None
         if images is not None and (len(images) != len(labels)
-                                   or images.shape[1:3] != self.input_size):
+                                   or images.shape[2:4] != self.input_size):
             raise ValueError(f"images of shape {images.shape} do not match {len(labels)} frames "
                              f"at {self.input_size}")
         self.images = images
@@ -164,34 +163,27 @@ class FramesDataset(Dataset):
         self._handles = {}
 
     def read_frame(self, i: int) -> np.ndarray:
-        """Frame i resized to the input size: uint8 (H, W, C)."""
+        """Frame i resized to the input size: uint8 (C, H, W)."""
         if self.images is not None:
             return self.images[i]
         frame = self._frames(int(self.labels.file[i]))[int(self.labels.frame[i])]
-        img = np.ascontiguousarray(frame.transpose(1, 2, 0))
-        h, w = self.input_size
-        if img.shape[:2] != (h, w):
-            shrink = img.shape[0] > h or img.shape[1] > w
-            img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
-            if img.ndim == 2:
-                img = img[:, :, None]
-        return img
+        return resize_frame(frame, self.input_size)
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
         img = self.read_frame(i)
         boxes = self.labels.boxes[i].copy()
         if self.augment:
             img, boxes = self._augment(img, boxes)
-        image = torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1))).float().div_(255.0)
+        image = torch.from_numpy(np.ascontiguousarray(img)).float().div_(255.0)
         return {"image": image, "class_id": torch.tensor(self.labels.class_id[i]),
                 "boxes": torch.from_numpy(boxes),
                 "n_boxes": torch.tensor(int((~np.isnan(boxes).any(axis=1)).sum()))}
 
     def _augment(self, img: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         rng = np.random.default_rng()
-        h, w = img.shape[:2]
+        h, w = img.shape[1:]
         if rng.random() < self.flip_p:
-            img = img[:, ::-1]
+            img = img[:, :, ::-1]
             boxes = np.stack([1 - boxes[:, 2], boxes[:, 1], 1 - boxes[:, 0], boxes[:, 3]], axis=1)
         dx = int(rng.integers(-int(self.max_shift * w), int(self.max_shift * w) + 1))
         dy = int(rng.integers(-int(self.max_shift * h), int(self.max_shift * h) + 1))
@@ -199,7 +191,7 @@ class FramesDataset(Dataset):
             shifted = np.zeros_like(img)
             ys, yd = (slice(0, h - dy), slice(dy, h)) if dy >= 0 else (slice(-dy, h), slice(0, h + dy))
             xs, xd = (slice(0, w - dx), slice(dx, w)) if dx >= 0 else (slice(-dx, w), slice(0, w + dx))
-            shifted[yd, xd] = img[ys, xs]
+            shifted[:, yd, xd] = img[:, ys, xs]
             img = shifted
             boxes = boxes + np.array([dx / w, dy / h, dx / w, dy / h], np.float32)
             boxes = np.clip(boxes, 0.0, 1.0)  # NaN padding stays NaN
@@ -208,7 +200,7 @@ class FramesDataset(Dataset):
 
 def load_images(paths: Sequence[str | os.PathLike], labels: FrameLabels,
                 input_size: Sequence[int]) -> np.ndarray:
-    """Every labelled frame resized to ``input_size``: uint8 (n, H, W, C), read in file order.
+    """Every labelled frame resized to ``input_size``: uint8 (n, C, H, W), read in file order.
 
     What :class:`FramesDataset` reads per item, done once: for a dataset that fits in memory
     (n x H x W x C bytes) this takes HDF5 decompression and resizing out of every epoch.
@@ -216,9 +208,10 @@ def load_images(paths: Sequence[str | os.PathLike], labels: FrameLabels,
     reader = FramesDataset(paths, labels, input_size)
     h, w = reader.input_size
     channels = reader._frames(int(labels.file[0])).shape[1] if len(labels) else 1
-    out = np.empty((len(labels), h, w, channels), np.uint8)
+    out = np.empty((len(labels), channels, h, w), np.uint8)
     for i in np.lexsort((labels.frame, labels.file)):  # sequential reads of each file
-        out[i] = reader.read_frame(int(i))
+        frame = reader._frames(int(labels.file[i]))[int(labels.frame[i])]
+        resize_frame(frame, (h, w), out=out[i])
     reader.close()
     return out
 

@@ -19,11 +19,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-import cv2
 import numpy as np
 
 from evgrasp.errors import EvgraspError
 from evgrasp.events import Events
+from evgrasp.framesfile import resize_frame
 from evgrasp.inference.onnx_runtime import softmax
 from evgrasp.inference.spec import InferenceWarning, ModelSpec
 
@@ -68,26 +68,19 @@ class TorchBackend:
 def preprocess(frames: np.ndarray, input_size: tuple[int, int]) -> np.ndarray:
     """uint8 frames (N, C, H, W) -> float32 in [0, 1] at ``input_size`` (H, W).
 
-    Exactly what training feeds the model (:meth:`evgrasp.data.FramesDataset.read_frame`): the
-    uint8 image is resized with OpenCV, area averaging when either side shrinks, else bilinear.
+    Exactly what training feeds the model: :func:`evgrasp.framesfile.resize_frame` (the
+    function :meth:`~evgrasp.data.FramesDataset.read_frame` uses), then / 255.
     """
     frames = np.asarray(frames)
     if frames.ndim != 4:
         raise EvgraspError(f"frames must be (N, C, H, W), got shape {frames.shape}")
-    n, c, h, w = frames.shape
-    out_h, out_w = input_size
-    if (h, w) == (out_h, out_w):
-        return frames.astype(np.float32) / np.float32(255.0)
-    interp = cv2.INTER_AREA if h > out_h or w > out_w else cv2.INTER_LINEAR
-    # channel by channel: no transposes, and OpenCV's result is the same as for the (H, W, C)
-    # image training resizes (tests/test_infer_predict.py checks it)
-    out = np.empty((n, c, out_h, out_w), np.float32)
-    resized = np.empty((out_h, out_w), np.uint8)
+    n, c = frames.shape[:2]
+    out = np.empty((n, c, *input_size), np.float32)
+    resized = np.empty((c, *input_size), np.uint8)
     scale = np.float32(255.0)
     for i in range(n):
-        for ch in range(c):
-            cv2.resize(frames[i, ch], (out_w, out_h), dst=resized, interpolation=interp)
-            np.divide(resized, scale, out=out[i, ch], dtype=np.float32)
+        np.divide(resize_frame(frames[i], input_size, out=resized), scale, out=out[i],
+                  dtype=np.float32)
     return out
 
 
