@@ -74,11 +74,11 @@ def _close_window(slot, w_start, window, n_touched, touched, t_last, count, out_
         n_visit = n_touched
     for j in range(n_visit):
         if n_visit == n_pix:
-            p = j
+            p = np.uint64(j)
             if c[p] == 0:
                 continue
         else:
-            p = touched[slot, j]
+            p = np.uint64(touched[slot, j])  # unsigned: no negative-index wraparound
         word = c[p]
         c[p] = 0
         if ch_freq >= 0:
@@ -152,10 +152,11 @@ def encode_chunk(t, x, y, start, stop_t, state, t_last, v, count, touched, n_tou
         xi = np.int64(x[i])
         yi = np.int64(y[i])
         p = yi * width + xi
-        tl = t_last[p]
+        pu = np.uint64(p)  # unsigned index: no negative-index wraparound per access
+        tl = t_last[pu]
         inc = 1  # added to the pixel's count word: one event, and SPIKE more for a spike
         if do_lif:
-            vp = v[p]
+            vp = v[pu]
             if ti > tl:
                 vp -= leak_per_us * (ti - tl)
                 vp = vp if vp > 0.0 else 0.0
@@ -166,7 +167,7 @@ def encode_chunk(t, x, y, start, stop_t, state, t_last, v, count, touched, n_tou
                     row = p - 2 * width - 2  # the default 5 x 5 square, unclipped: fixed loops
                     for _ in range(5):
                         for dx in range(5):
-                            v[row + dx] = 0.0
+                            v[np.uint64(row + dx)] = 0.0
                         row += width
                 else:
                     x_lo = max(xi - radius, 0)
@@ -176,15 +177,15 @@ def encode_chunk(t, x, y, start, stop_t, state, t_last, v, count, touched, n_tou
                         for xx in range(x_lo, x_hi):
                             v[row + xx] = 0.0
             else:
-                v[p] = vp
-        t_last[p] = max(tl, ti)
+                v[pu] = vp
+        t_last[pu] = max(tl, ti)
         if n_slots == 1:
             # one open window, and ti < ws0 + window once the windows before ti are closed
             if ti >= ws0:
-                c = count0[p]
-                touched0[nt0] = p  # kept only if this is the pixel's first event (branchless)
+                c = count0[pu]
+                touched0[np.uint64(nt0)] = p  # kept only if the pixel's first event (branchless)
                 nt0 += c == 0
-                count0[p] = c + inc
+                count0[pu] = c + inc
         else:
             ws = ws0
             s = slot0
@@ -192,11 +193,11 @@ def encode_chunk(t, x, y, start, stop_t, state, t_last, v, count, touched, n_tou
                 if ws > ti:
                     break
                 if ti < ws + window:
-                    c = count[s, p]
+                    c = count[s, pu]
                     nt = n_touched[s]
                     touched[s, nt] = p
                     n_touched[s] = nt + (c == 0)
-                    count[s, p] = c + inc
+                    count[s, pu] = c + inc
                 ws += stride
                 s += 1
                 if s == n_slots:
