@@ -28,6 +28,9 @@ MAX_OFF = 1 << 13
 MAX_REF = (1 << 8) + (1 << 3)  # 264
 
 
+U = np.uint64  # array indices as unsigned: Numba then skips the negative-index wraparound
+
+
 @nb.njit(cache=True, nogil=True)
 def compress_into(src: np.ndarray, dst: np.ndarray, table: np.ndarray) -> int:
     """Compress ``src`` (uint8) into ``dst``; the size written, or 0 if it does not fit.
@@ -49,17 +52,17 @@ def compress_into(src: np.ndarray, dst: np.ndarray, table: np.ndarray) -> int:
     while i < n:
         match = False
         if i + 2 < n:
-            v = (np.int64(src[i]) << 16) | (np.int64(src[i + 1]) << 8) | np.int64(src[i + 2])
+            v = (np.int64(src[U(i)]) << 16) | (np.int64(src[U(i + 1)]) << 8) | np.int64(src[U(i + 2)])
             h = ((v * 2654435761) >> (32 - HLOG)) & mask
-            entry = table[h]
-            table[h] = ((i + 1) << 24) | v
+            entry = table[U(h)]
+            table[U(h)] = ((i + 1) << 24) | v
             ref = (entry >> 24) - 1
             off = i - ref - 1
             match = ((entry & 0xFFFFFF) == v) & (ref >= 0) & (off < MAX_OFF)
         if match:
             end = min(n - i, MAX_REF)
             length = 3
-            while length < end and src[ref + length] == src[i + length]:
+            while length < end and src[U(ref + length)] == src[U(i + length)]:
                 length += 1
             if op + 3 > cap:
                 return 0
@@ -83,7 +86,7 @@ def compress_into(src: np.ndarray, dst: np.ndarray, table: np.ndarray) -> int:
         else:
             if op >= cap:
                 return 0
-            dst[op] = src[i]
+            dst[U(op)] = src[U(i)]
             op += 1
             lit += 1
             i += 1
