@@ -168,15 +168,16 @@ def decode_events_aedat4(words, width, height, last_t, has_last, out_t, out_x, o
     n = len(words) // 2
     prev = last_t if has_last else (words[0] if n else 0)
     for i in range(n):
-        ti = words[2 * i]
-        rest = words[2 * i + 1]
+        ti = words[np.uint64(2 * i)]  # unsigned indices: no negative-index wraparound
+        rest = words[np.uint64(2 * i + 1)]
         xi = np.int16(rest & 0xFFFF)
         yi = np.int16((rest >> 16) & 0xFFFF)
         bad, n_back, worst, worst_i = _check_event(i, ti, xi, yi, width, height, prev,
                                                    bad, n_back, worst, worst_i)
         prev = ti
-        out_t[at + i] = ti
-        out_x[at + i] = xi
-        out_y[at + i] = yi
-        out_p[at + i] = 1 if (rest >> 32) & 0xFF else 0
+        k = np.uint64(at + i)
+        out_t[k] = ti
+        out_x[k] = xi
+        out_y[k] = yi
+        out_p[k] = 1 if (rest >> 32) & 0xFF else 0
     return bad, n_back, worst, worst_i, prev
