@@ -56,3 +56,20 @@ def assert_clean_error(proc: subprocess.CompletedProcess, *needles: str) -> None
     assert len(err.splitlines()) == 1, err
     for needle in needles:
         assert needle in err, (needle, err)
+
+
+def read_or_refuse(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` and read every event in chunks of 64: the reader either
+    finishes (recovery warnings allowed) or refuses with our own error, nothing else."""
+    import warnings
+
+    from evgrasp.errors import EvgraspError
+    from evgrasp.io import RecoveryWarning, open_recording
+
+    path.write_bytes(data)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RecoveryWarning)
+        try:
+            sum(len(c) for c in open_recording(path).chunks(max_events=64))
+        except EvgraspError:
+            pass

@@ -10,9 +10,9 @@ import dv_processing as dv
 import lz4.frame
 import numpy as np
 import pytest
-from conftest import assert_clean_error, run_cli
+from conftest import assert_clean_error, read_or_refuse, run_cli
 
-from evgrasp.errors import EvgraspError, FormatError
+from evgrasp.errors import FormatError
 from evgrasp.events import Events
 from evgrasp.io import RecoveryWarning, open_recording, read_events, write_recording
 from evgrasp.io import _aedat4_format as fmt
@@ -277,13 +277,7 @@ def test_every_error_is_ours_never_a_crash(tmp_path, davis346_aedat4):
     for at in rng.integers(HEADER_END, 90_000, 40):
         damaged = bytearray(data)
         damaged[int(at)] ^= 0xFF
-        path.write_bytes(bytes(damaged))
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RecoveryWarning)
-            try:
-                read_events(path)
-            except EvgraspError:
-                pass
+        read_or_refuse(path, bytes(damaged))
 
 
 def test_stopping_early_and_reading_again(tmp_path):

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import struct
-import warnings
 
 import numpy as np
 import pytest
+from conftest import read_or_refuse
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -176,20 +176,10 @@ def test_writers_refuse_what_a_file_cannot_hold(tmp_path):
 
 # fuzzing: random bytes after a valid header never raise anything but our own error ---------
 
-def _fuzz(path, data: bytes) -> None:
-    path.write_bytes(data)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RecoveryWarning)
-        try:
-            read_all(path)
-        except EvgraspError:
-            pass
-
-
 @FUZZ
 @given(body=st.binary(max_size=3000))
 def test_fuzz_aedat2(tmp_path, body):
-    _fuzz(tmp_path / "f.aedat", JAER_HEAD + body)
+    read_or_refuse(tmp_path / "f.aedat", JAER_HEAD + body)
 
 
 @FUZZ
@@ -200,22 +190,22 @@ def test_fuzz_aedat2(tmp_path, body):
 def test_fuzz_aedat3(tmp_path, body, packet):
     etype, src, size, tsoff, ovf, cap, num = packet
     head = struct.pack("<hhiiiiii", etype, src, size, tsoff, ovf, cap, num, num)
-    _fuzz(tmp_path / "f.aedat3", CAER_HEAD + head + body)
+    read_or_refuse(tmp_path / "f.aedat3", CAER_HEAD + head + body)
 
 
 @FUZZ
 @given(n=st.integers(0, 300), body=st.binary(max_size=3000))
 def test_fuzz_npy(tmp_path, n, body):
-    _fuzz(tmp_path / "f.npy", _header(n) + body)
+    read_or_refuse(tmp_path / "f.npy", _header(n) + body)
 
 
 @FUZZ
 @given(cut=st.integers(14, 60_000), body=st.binary(max_size=2000))
 def test_fuzz_aedat4_truncated_or_garbage_after_the_header(tmp_path, davis346_aedat4, cut, body):
     data = davis346_aedat4.read_bytes()
-    _fuzz(tmp_path / "f.aedat4", data[:cut])
-    _fuzz(tmp_path / "g.aedat4", b"#!AER-DAT4.0\r\n" + body)
-    _fuzz(tmp_path / "h.aedat4", data[:3126] + body)  # a valid IOHeader, then garbage
+    read_or_refuse(tmp_path / "f.aedat4", data[:cut])
+    read_or_refuse(tmp_path / "g.aedat4", b"#!AER-DAT4.0\r\n" + body)
+    read_or_refuse(tmp_path / "h.aedat4", data[:3126] + body)  # a valid IOHeader, then garbage
 
 
 @pytest.mark.timeout(120)
@@ -227,4 +217,4 @@ def test_fuzz_aedat4_flipped_payload_bytes(tmp_path, davis346_aedat4, flips):
     data = bytearray(davis346_aedat4.read_bytes()[:160_000])
     for at, mask in flips:
         data[at] ^= mask
-    _fuzz(tmp_path / "p.aedat4", bytes(data))
+    read_or_refuse(tmp_path / "p.aedat4", bytes(data))
