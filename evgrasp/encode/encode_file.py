@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import tempfile
@@ -152,8 +153,8 @@ def _encode_to_part(path: str, cfg: EncoderConfig, chunk_events: int,
     """Frames and window starts of one recording in a temporary file, lzf-compressed here so
     that the parent copies the compressed chunks as they are."""
     gen = encode_recording(path, cfg, chunk_events)
-    writer = None
-    try:
+    with contextlib.ExitStack() as stack:  # the writer, made at the first frames, closes with it
+        writer = None
         while True:
             try:
                 frames, ts, te = next(gen)
@@ -162,14 +163,8 @@ def _encode_to_part(path: str, cfg: EncoderConfig, chunk_events: int,
                 break
             if writer is None:
                 _, c, h, w = frames.shape
-                writer = FramesWriter(out, cfg.channels, (w, h), threads=1)
+                writer = stack.enter_context(FramesWriter(out, cfg.channels, (w, h), threads=1))
             writer.append(frames, ts, te, copy=False)
-    except BaseException:
-        if writer is not None:
-            writer.abort()
-        raise
-    if writer is not None:
-        writer.close()
     return out, n_events, n_late
 
 
