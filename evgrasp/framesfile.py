@@ -251,27 +251,6 @@ class FramesWriter:
         self._f.close()
 
 
-def resize_frame(frame: np.ndarray, input_size: Sequence[int],
-                 out: np.ndarray | None = None) -> np.ndarray:
-    """A uint8 frame (C, H, W) at ``input_size`` (H, W): OpenCV, area averaging when either
-    side shrinks, else bilinear; channel by channel, so no transposes (OpenCV resizes the
-    channels of an (H, W, C) image independently too: same result)."""
-    h, w = int(input_size[0]), int(input_size[1])
-    c, fh, fw = frame.shape
-    if (fh, fw) == (h, w):
-        if out is None:
-            return np.ascontiguousarray(frame)
-        out[:] = frame
-        return out
-    import cv2  # here: the encoder, which imports this module, does not need it
-
-    out = np.empty((c, h, w), np.uint8) if out is None else out
-    interp = cv2.INTER_AREA if fh > h or fw > w else cv2.INTER_LINEAR
-    for ch in range(c):
-        cv2.resize(frame[ch], (w, h), dst=out[ch], interpolation=interp)
-    return out
-
-
 def _str_list(value: Any) -> list[str]:
     if isinstance(value, (str, bytes)):
         value = [value]

@@ -141,13 +141,17 @@ def encode_only(pieces: list, sensor_size, repeats: int) -> np.ndarray:
     return np.asarray(out[2:])
 
 
-def preprocess_ms(sensor_size, n: int = 50) -> float:
+def preprocess_ms(sensor_size, size: int, n: int = 100) -> float:
+    """Median milliseconds of one frame's preprocessing (after a warm-up call)."""
     frame = np.random.default_rng(0).integers(0, 255, (1, 3, sensor_size[1], sensor_size[0]),
                                               dtype=np.uint8)
-    t = time.perf_counter()
+    preprocess(frame, (size, size))
+    times = []
     for _ in range(n):
-        preprocess(frame, (224, 224))
-    return (time.perf_counter() - t) / n * 1e3
+        t = time.perf_counter()
+        preprocess(frame, (size, size))
+        times.append(time.perf_counter() - t)
+    return float(np.median(times)) * 1e3
 
 
 def throughput(backend, input_size, batch: int, seconds: float = 3.0) -> float:
@@ -193,14 +197,15 @@ def main() -> int:
     print(f"Machine: {cpu_model()}, {os.cpu_count()} cores visible, {args.threads} threads; "
           f"torch {torch.__version__}; load average before the run "
           f"{load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f}")
-    print(f"Matmul peak (2048^2, best run): fp32 {peak32:.0f} GFLOP/s, bf16 {peak16:.0f} GFLOP/s; "
+    print(f"Matmul peak at the start (2048^2, best run): fp32 {peak32:.0f} GFLOP/s, "
+          f"bf16 {peak16:.0f} GFLOP/s; "
           f"memory bandwidth (256 MiB copy, best of 5): {bandwidth:.1f} GB/s")
     print(f"Windows: 20 ms windows of {RECORDING.name} ({len(events) / len(pieces):.0f} events "
           f"per window), encoded frequency+SAE+LIF at {sensor[0]}x{sensor[1]}\n")
     print("| input | path | latency median (ms) | latency p99 (ms) | batch 16 (frames/s) | "
           "batch 64 (frames/s) | GFLOP/frame | compute limit (ms) | median / limit | "
-          "roofline limit (ms) | median / roofline |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+          "roofline limit (ms) | median / roofline | peak next to it (GFLOP/s) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         for size in sizes:
             torch.manual_seed(0)
@@ -213,17 +218,22 @@ def main() -> int:
             export_onnx(spec, net, onnx_path)
             int8_path = Path(tmp) / f"m{size[0]}_int8.onnx"
             export_onnx(spec, net, int8_path, int8_dense=True)
-            paths = [("PyTorch eager fp32", TorchBackend(net), peak32),
+            paths = [("PyTorch eager fp32", TorchBackend(net), torch.float32),
                      ("PyTorch bf16 + channels-last",
                       TorchBackend(build_model("csa_aincepnet", NUM_CLASSES, 3, size).eval(),
-                                   "bf16", channels_last=True), peak16),
-                     ("ONNX Runtime fp32", OnnxBackend(onnx_path, threads=args.threads), peak32),
+                                   "bf16", channels_last=True), torch.bfloat16),
+                     ("ONNX Runtime fp32", OnnxBackend(onnx_path, threads=args.threads),
+                      torch.float32),
                      ("ONNX Runtime fp32, int8 dense (`--int8-dense`)",
-                      OnnxBackend(int8_path, threads=args.threads), peak32)]
+                      OnnxBackend(int8_path, threads=args.threads), torch.float32)]
             dense_bytes = {"ONNX Runtime fp32, int8 dense (`--int8-dense`)": 1,
                            "PyTorch bf16 + channels-last": 2}
-            for name, backend, peak in paths:
+            for name, backend, dtype in paths:
+                # the limit is measured next to the path it judges: this VM's speed drifts by
+                # up to 2x within minutes, which a peak taken once per run would not follow
+                peak = matmul_peak(dtype, seconds=1.0)
                 lat = latency(Predictor(spec, backend), pieces, sensor, args.repeats)
+                peak = max(peak, matmul_peak(dtype, seconds=1.0))
                 tp = [throughput(backend, size, b) for b in (16, 64)]
                 limit = flops / (peak * 1e9) * 1e3
                 roof = roofline_ms(net, size, peak, bandwidth, dense_bytes.get(name, 4))
@@ -231,11 +241,12 @@ def main() -> int:
                 print(f"| {size[0]}x{size[1]} | {name} | {med:.1f} | "
                       f"{np.percentile(lat, 99):.1f} | {tp[0]:.0f} | {tp[1]:.0f} | "
                       f"{flops / 1e9:.2f} | {limit:.1f} | {med / limit:.1f}x | {roof:.1f} | "
-                      f"{med / roof:.1f}x |", flush=True)
+                      f"{med / roof:.1f}x | {peak:.0f} |", flush=True)
     enc_ms = encode_only(pieces, sensor, args.repeats)
     print(f"\nEncode alone (StreamEncoder.push of one window's events): median "
           f"{np.median(enc_ms):.2f} ms, p99 {np.percentile(enc_ms, 99):.2f} ms; preprocessing "
-          f"(resize to 224x224): {preprocess_ms(sensor):.2f} ms")
+          "(resize + scale to the input, median): "
+          + ", ".join(f"{h}x{w} {preprocess_ms(sensor, h):.2f} ms" for h, w in sizes))
     return 0
 
 

@@ -19,8 +19,9 @@ import torch
 from torch.utils.data import Dataset
 
 from evgrasp.errors import EvgraspError, FormatError
-from evgrasp.framesfile import FramesMeta, read_meta, resize_frame
+from evgrasp.framesfile import FramesMeta, read_meta
 from evgrasp.labels import rect_to_bbox
+from evgrasp.resize import resize_frame
 
 #: file attributes that describe the dataset, not the encoder
 _DATASET_ATTRS = {"classes", "sources", "evgrasp_version", "width", "height"}

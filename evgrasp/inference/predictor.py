@@ -23,9 +23,9 @@ import numpy as np
 
 from evgrasp.errors import EvgraspError
 from evgrasp.events import Events
-from evgrasp.framesfile import resize_frame
 from evgrasp.inference.onnx_runtime import softmax
 from evgrasp.inference.spec import InferenceWarning, ModelSpec
+from evgrasp.resize import resize_frame
 
 if TYPE_CHECKING:
     from torch import nn
@@ -68,19 +68,16 @@ class TorchBackend:
 def preprocess(frames: np.ndarray, input_size: tuple[int, int]) -> np.ndarray:
     """uint8 frames (N, C, H, W) -> float32 in [0, 1] at ``input_size`` (H, W).
 
-    Exactly what training feeds the model: :func:`evgrasp.framesfile.resize_frame` (the
-    function :meth:`~evgrasp.data.FramesDataset.read_frame` uses), then / 255.
+    Exactly what training feeds the model: :func:`evgrasp.resize.resize_frame` (the
+    function :meth:`~evgrasp.data.FramesDataset.read_frame` uses), then / 255, in one pass.
     """
     frames = np.asarray(frames)
     if frames.ndim != 4:
         raise EvgraspError(f"frames must be (N, C, H, W), got shape {frames.shape}")
     n, c = frames.shape[:2]
     out = np.empty((n, c, *input_size), np.float32)
-    resized = np.empty((c, *input_size), np.uint8)
-    scale = np.float32(255.0)
     for i in range(n):
-        np.divide(resize_frame(frames[i], input_size, out=resized), scale, out=out[i],
-                  dtype=np.float32)
+        resize_frame(frames[i], input_size, out=out[i], scale=255.0)
     return out
 
 
