@@ -183,3 +183,72 @@ def test_magic_line_not_name_picks_the_reader(tmp_path, davis346_aedat4):
     (tmp_path / "x.aedat3").rename(tmp_path / "misnamed.aedat4")
     rec = open_recording(tmp_path / "misnamed.aedat4")
     assert rec.format == "aedat3" and read_events(rec.path).equals(ev)
+
+
+def _npy_of(tmp_path, t, x, y, name="par.npy"):
+    n = len(t)
+    ev = Events(np.asarray(t), np.asarray(x), np.asarray(y), np.arange(n) % 2, (346, 260))
+    path = tmp_path / name
+    write_recording(path, ev, ev.sensor_size, "")
+    return path, ev
+
+
+@pytest.mark.parametrize("threads", [1, 2, 3])
+@pytest.mark.parametrize("max_events", [300_000, 1_000_000])
+@pytest.mark.parametrize("layout", ["ours", "wide"])
+def test_npy_parallel_parts_give_the_sequential_result(tmp_path, threads, max_events, layout):
+    """Blocks converted in parts on several threads: same events, same counters, and steps
+    back in time counted across part and block boundaries (where the parts chain); for our
+    writer's packed records (raw-byte kernel) and other field types (strided views)."""
+    from evgrasp.io.npy import NpyRecording, write_sidecar
+
+    rng = np.random.default_rng(threads)
+    n = 700_001
+    t = np.cumsum(rng.integers(0, 3, n)).astype(np.int64)
+    back = [1, n // 3, n // 2, 2 * n // 3, 300_000, n - 1]  # part and block boundaries too
+    t[back] -= 40
+    path, ev = _npy_of(tmp_path, t, rng.integers(0, 346, n), rng.integers(0, 260, n))
+    if layout == "wide":
+        wide = np.zeros(n, [("p", "?"), ("t", "<i8"), ("x", "<u4"), ("y", "<i4")])
+        for name in "txyp":
+            wide[name] = getattr(ev, name)
+        np.save(path, wide)
+        write_sidecar(path.with_name(path.name + ".json"), ev.sensor_size, "")
+
+    rec = NpyRecording(path, threads=threads)
+    got = Events.concat(rec.chunks(max_events=max_events))
+    assert got.equals(ev)
+    steps = np.diff(t)
+    assert rec.stats["backwards_steps"] == int((steps < 0).sum())
+    assert rec.stats["max_backwards_us"] == int(-steps.min())
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_npy_parallel_parts_report_the_first_bad_event(tmp_path, threads):
+    from evgrasp.events import EVENT_DTYPE
+    from evgrasp.io.npy import NpyRecording, write_sidecar
+
+    n = 400_000
+    arr = np.zeros(n, EVENT_DTYPE)
+    arr["t"], arr["x"], arr["y"] = np.arange(n), 3, 2
+    arr["x"][[250_000, 390_000]] = 400  # both in the last part: the first one is reported
+    path = tmp_path / "bad.npy"
+    np.save(path, arr)  # (our writer refuses such events)
+    write_sidecar(path.with_name("bad.npy.json"), (346, 260), "")
+    header = path.stat().st_size - n * arr.dtype.itemsize
+
+    with pytest.raises(FormatError, match=r"\(400, 2\) is outside") as info:
+        Events.concat(NpyRecording(path, threads=threads).chunks())
+    assert info.value.offset == header + 250_000 * arr.dtype.itemsize
+
+
+def test_npy_cut_short_while_read_is_an_error_not_a_crash(tmp_path):
+    """Blocks are memory-mapped: a file truncated under the reader must give our error (a
+    mapped page past the end would kill the process with SIGBUS)."""
+    path, _ = _npy_of(tmp_path, np.arange(5000), np.full(5000, 1), np.full(5000, 1))
+    chunks = open_recording(path).chunks(max_events=1000)
+    assert len(next(chunks)) == 1000
+    with open(path, "r+b") as f:
+        f.truncate(path.stat().st_size - 2000 * 13)
+    with pytest.raises(FormatError, match="file shrank while it was read"):
+        list(chunks)

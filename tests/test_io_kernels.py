@@ -6,7 +6,12 @@ import numpy as np
 import pytest
 
 from evgrasp.io import _aedat4_format as fmt
-from evgrasp.io._kernels import check_block, copy_check_fields, decode_events_aedat4
+from evgrasp.io._kernels import (
+    check_block,
+    copy_check_fields,
+    decode_events_aedat4,
+    decode_npy_records,
+)
 
 W, H = 346, 260
 
@@ -59,6 +64,16 @@ def test_kernels_equal_the_reference(seed, bad, has_last):
     if not bad:
         np.testing.assert_array_equal(out[1], x)
         np.testing.assert_array_equal(out[2], y)
+    # .npy fast path: our packed 13-byte records read from raw bytes (int16 by layout, so a
+    # bad x is one int16 can hold)
+    x16 = np.where(x > W, W + 5, x)
+    packed = np.zeros(len(t), [("t", "<i8"), ("x", "<i2"), ("y", "<i2"), ("p", "?")])
+    packed["t"], packed["x"], packed["y"], packed["p"] = t, x16, y, p
+    outn = [np.empty(len(t), c.dtype) for c in out]
+    got = decode_npy_records(packed.view(np.uint8), len(t), True, W, H, last_t, has_last, *outn)
+    assert tuple(int(v) for v in got) == reference(t, x16, y, last_t, has_last)
+    for col, ref in zip(outn, (t, x16, y, p != 0), strict=True):
+        np.testing.assert_array_equal(col, ref)
     # AEDAT 4.0 path: DV Event structs as int64 words (int16 coordinates by format)
     if not bad:
         structs = np.zeros(len(t), fmt.EVENT_STRUCT)

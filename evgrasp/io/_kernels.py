@@ -71,6 +71,47 @@ def copy_check_fields(ts, xs, ys, ps, width, height, last_t, has_last, out_t, ou
     return bad, n_back, worst, worst_i, prev
 
 
+#: the .npy record layout of our writer (numpy's packed t <i8, x <i2, y <i2, p 1 byte)
+NPY_RECORD_BYTES = 13
+
+
+@nb.njit(cache=True, nogil=True)
+def decode_npy_records(buf, n, p_bool, width, height, last_t, has_last, out_t, out_x, out_y,
+                       out_p):
+    """Copy and check ``n`` packed 13-byte records (t ``<i8``, x and y ``<i2``, p one byte,
+    a bool when ``p_bool``) from the raw bytes ``buf``; the counters of :func:`check_block`.
+
+    Same result as :func:`copy_check_fields` on that layout. With the record size and field
+    offsets constant, LLVM merges each field's byte loads into one load: 1.1-1.3x the strided
+    views' speed here (a runtime record size is slower than the views).
+    """
+    bad = -1
+    n_back = 0
+    worst = 0
+    worst_i = -1
+    prev = last_t
+    if not has_last and n:
+        prev = np.int64(0)
+        for k in range(8):
+            prev |= np.int64(buf[k]) << (8 * k)
+    for i in range(n):
+        at = i * NPY_RECORD_BYTES
+        ti = np.int64(0)
+        for k in range(8):
+            ti |= np.int64(buf[at + k]) << (8 * k)
+        xi = np.int16(np.uint16(buf[at + 8]) | (np.uint16(buf[at + 9]) << 8))
+        yi = np.int16(np.uint16(buf[at + 10]) | (np.uint16(buf[at + 11]) << 8))
+        bad, n_back, worst, worst_i = _check_event(i, ti, np.int64(xi), np.int64(yi), width,
+                                                   height, prev, bad, n_back, worst, worst_i)
+        prev = ti
+        out_t[i] = ti
+        out_x[i] = xi
+        out_y[i] = yi
+        pv = buf[at + 12]
+        out_p[i] = (pv != 0) if p_bool else pv
+    return bad, n_back, worst, worst_i, prev
+
+
 @nb.njit(cache=True, nogil=True)
 def copy_fields(ts, xs, ys, ps, out_t, out_x, out_y, out_p, start):
     """Copy strided record fields (a dv-processing batch) into contiguous arrays at ``start``."""
