@@ -29,9 +29,9 @@ def reference(t, x, y, last_t, has_last):
             int(t[-1]) if len(t) else (last_t if has_last else 0))
 
 
-def random_block(seed: int, n: int, bad: bool):
+def random_block(seed: int, n: int, bad: bool, monotonic: bool = False):
     rng = np.random.default_rng(seed)
-    t = np.cumsum(rng.integers(-30, 100, n))  # some steps back
+    t = np.cumsum(rng.integers(0 if monotonic else -30, 100, n))  # else some steps back
     x, y = rng.integers(0, W, n), rng.integers(0, H, n)
     if bad:
         k = rng.integers(0, n, 2)
@@ -44,9 +44,13 @@ def random_block(seed: int, n: int, bad: bool):
 @pytest.mark.parametrize("seed", range(4))
 @pytest.mark.parametrize("bad", [False, True])
 @pytest.mark.parametrize("has_last", [False, True])
-def test_kernels_equal_the_reference(seed, bad, has_last):
-    t, x, y, p = random_block(seed, 500, bad)
-    last_t = int(t[0]) + 50  # a step back into the block when has_last
+@pytest.mark.parametrize("monotonic", [False, True])
+def test_kernels_equal_the_reference(seed, bad, has_last, monotonic):
+    """Every copy kernel against the NumPy reference: monotonic blocks without bad events
+    take the kernels' one-pass path, the others their exact second pass."""
+    t, x, y, p = random_block(seed, 500, bad, monotonic)
+    # has_last: a step back into the block, or (monotonic) a last timestamp just before it
+    last_t = int(t[0]) + (-5 if monotonic else 50)
     want = reference(t, x, y, last_t, has_last)
     # check_block on int16 columns: only comparable where nothing wraps
     if not bad:

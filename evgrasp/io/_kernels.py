@@ -2,6 +2,12 @@
 
 Each kernel returns counters instead of raising, so that the Python side can build a
 :class:`~evgrasp.errors.FormatError` with the file name and byte offset.
+
+The copy kernels keep their checks vectorisable: one pass copies the fields and reduces
+"any coordinate outside", "steps back" and "largest step back" without branches (SIMD); only
+when a coordinate is outside or time went back does a second, exact pass find the indices
+(the counters of :func:`check_block`). Recordings without either (the normal case) pay one
+pass at about twice the speed of per-event index bookkeeping.
 """
 
 from __future__ import annotations
@@ -25,6 +31,13 @@ def _check_event(i, ti, xi, yi, width, height, prev, bad, n_back, worst, worst_i
             worst = -step
             worst_i = i
     return bad, n_back, worst, worst_i
+
+
+@nb.njit(inline="always")
+def _outside(xi, yi, width, height):
+    """1 when (xi, yi) lies outside the sensor; unsigned compares, no branch."""
+    return (np.uint64(np.int64(xi)) >= np.uint64(width)) | (np.uint64(np.int64(yi))
+                                                             >= np.uint64(height))
 
 
 @nb.njit(cache=True, nogil=True)
@@ -51,23 +64,38 @@ def copy_check_fields(ts, xs, ys, ps, width, height, last_t, has_last, out_t, ou
     """Copy record fields of any integer types (strided views of a structured block) into the
     contiguous ``out_*`` columns and check them in the same pass; the counters of
     :func:`check_block`, the coordinates tested before they are narrowed to int16."""
-    bad = -1
-    n_back = 0
-    worst = 0
-    worst_i = -1
     n = len(ts)
     prev = last_t if has_last else (np.int64(ts[0]) if n else 0)
+    first = prev
+    outside = False
+    n_back = 0
+    worst = np.int64(0)
     for i in range(n):
         ti = np.int64(ts[i])
         xi = np.int64(xs[i])
         yi = np.int64(ys[i])
-        bad, n_back, worst, worst_i = _check_event(i, ti, xi, yi, width, height, prev,
-                                                   bad, n_back, worst, worst_i)
+        outside |= _outside(xi, yi, width, height)
+        back = prev - ti
+        n_back += back > 0
+        worst = max(worst, back)
         prev = ti
         out_t[i] = ti
         out_x[i] = xi
         out_y[i] = yi
         out_p[i] = ps[i]
+    if not outside and worst == 0:
+        return -1, n_back, worst, -1, prev
+    bad = -1
+    n_back = 0
+    worst = 0
+    worst_i = -1
+    prev = first
+    for i in range(n):  # rare: the exact indices, on the unnarrowed fields
+        ti = np.int64(ts[i])
+        bad, n_back, worst, worst_i = _check_event(i, ti, np.int64(xs[i]), np.int64(ys[i]),
+                                                   width, height, prev, bad, n_back, worst,
+                                                   worst_i)
+        prev = ti
     return bad, n_back, worst, worst_i, prev
 
 
@@ -82,13 +110,12 @@ def decode_npy_records(buf, n, p_bool, width, height, last_t, has_last, out_t, o
     a bool when ``p_bool``) from the raw bytes ``buf``; the counters of :func:`check_block`.
 
     Same result as :func:`copy_check_fields` on that layout. With the record size and field
-    offsets constant, LLVM merges each field's byte loads into one load: 1.1-1.3x the strided
-    views' speed here (a runtime record size is slower than the views).
+    offsets constant, LLVM merges each field's byte loads into one load (a runtime record
+    size is slower than the strided views).
     """
-    bad = -1
+    outside = False
     n_back = 0
-    worst = 0
-    worst_i = -1
+    worst = np.int64(0)
     prev = last_t
     if not has_last and n:
         prev = np.int64(0)
@@ -101,15 +128,20 @@ def decode_npy_records(buf, n, p_bool, width, height, last_t, has_last, out_t, o
             ti |= np.int64(buf[at + k]) << (8 * k)
         xi = np.int16(np.uint16(buf[at + 8]) | (np.uint16(buf[at + 9]) << 8))
         yi = np.int16(np.uint16(buf[at + 10]) | (np.uint16(buf[at + 11]) << 8))
-        bad, n_back, worst, worst_i = _check_event(i, ti, np.int64(xi), np.int64(yi), width,
-                                                   height, prev, bad, n_back, worst, worst_i)
+        outside |= _outside(xi, yi, width, height)
+        back = prev - ti
+        n_back += back > 0
+        worst = max(worst, back)
         prev = ti
         out_t[i] = ti
         out_x[i] = xi
         out_y[i] = yi
         pv = buf[at + 12]
         out_p[i] = (pv != 0) if p_bool else pv
-    return bad, n_back, worst, worst_i, prev
+    if not outside and worst == 0:
+        return -1, n_back, worst, -1, prev
+    # rare: exact indices from the columns (int16 coordinates: nothing was narrowed)
+    return check_block(out_t[:n], out_x[:n], out_y[:n], width, height, last_t, has_last)
 
 
 @nb.njit(cache=True, nogil=True)
@@ -202,23 +234,28 @@ def decode_events_aedat4(words, width, height, last_t, has_last, out_t, out_x, o
     timestamp, then x (bits 0-15), y (16-31) and the polarity bool (32-39). Reading whole
     words is faster than four strided field views. Polarity is 1 for any nonzero byte.
     """
-    bad = -1
-    n_back = 0
-    worst = 0
-    worst_i = -1
     n = len(words) // 2
     prev = last_t if has_last else (words[0] if n else 0)
+    outside = False
+    n_back = 0
+    worst = np.int64(0)
     for i in range(n):
         ti = words[np.uint64(2 * i)]  # unsigned indices: no negative-index wraparound
         rest = words[np.uint64(2 * i + 1)]
         xi = np.int16(rest & 0xFFFF)
         yi = np.int16((rest >> 16) & 0xFFFF)
-        bad, n_back, worst, worst_i = _check_event(i, ti, xi, yi, width, height, prev,
-                                                   bad, n_back, worst, worst_i)
+        outside |= _outside(xi, yi, width, height)
+        back = prev - ti
+        n_back += back > 0
+        worst = max(worst, back)
         prev = ti
         k = np.uint64(at + i)
         out_t[k] = ti
         out_x[k] = xi
         out_y[k] = yi
-        out_p[k] = 1 if (rest >> 32) & 0xFF else 0
-    return bad, n_back, worst, worst_i, prev
+        out_p[k] = ((rest >> 32) & 0xFF) != 0
+    if not outside and worst == 0:
+        return -1, n_back, worst, -1, prev
+    # rare: exact indices from the columns (int16 coordinates: nothing was narrowed)
+    return check_block(out_t[at:at + n], out_x[at:at + n], out_y[at:at + n], width, height,
+                       last_t, has_last)
