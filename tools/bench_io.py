@@ -2,7 +2,10 @@
 
 Tiles the real DAVIS346 recording to >= 20 M events, writes it as AEDAT 2.0, 3.1, 4.0 and
 .npy, and reads each file in a fresh subprocess per reader, reporting M events/s and peak
-memory (``ru_maxrss``). Then writes a 100 M event file per streaming format and shows that our
+memory (``VmHWM``). The readers of a format run in interleaved rounds (each reader once per
+round, ``--repeat`` rounds): the table gives each reader's best and median, and a paired line
+per format how often and by how much ours beat the fastest peer of the same round, which this
+drifting machine cannot fake by speeding up between one reader's runs and the next's. Then writes a 100 M event file per streaming format and shows that our
 readers' peak memory does not grow with the file. The writer section writes the same tiled
 events as AEDAT 4.0 with our encoder and with dv-processing's MonoCameraWriter (fed one
 ``EventStore.push_back`` per event, its Python API's only way in). Prints Markdown tables;
@@ -105,20 +108,44 @@ def measure(reader: str, path: str) -> dict:
             "peak_mb": _rss_mb(), "base_mb": base}
 
 
-def run_reader(reader: str, path: Path, repeat: int, cpus: str = "") -> dict:
-    """Best of ``repeat`` fresh subprocesses (the file is in the page cache for all)."""
-    best = None
-    for _ in range(repeat):
-        with open(path, "rb") as f:
-            while f.read(1 << 24):
-                pass
-        pin = ["taskset", "-c", cpus] if cpus else []
-        proc = subprocess.run([*pin, sys.executable, __file__, "--measure", reader, str(path)],
-                              capture_output=True, text=True, check=True)
-        result = json.loads(proc.stdout.strip().splitlines()[-1])
-        if best is None or result["seconds"] < best["seconds"]:
-            best = result
-    return best
+def run_reader(reader: str, path: Path, cpus: str = "") -> dict:
+    """One read of ``path`` by ``reader`` in a fresh subprocess (the file in the page cache)."""
+    with open(path, "rb") as f:
+        while f.read(1 << 24):
+            pass
+    pin = ["taskset", "-c", cpus] if cpus else []
+    proc = subprocess.run([*pin, sys.executable, __file__, "--measure", reader, str(path)],
+                          capture_output=True, text=True, check=True)
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def run_rounds(readers: list[str], path: Path, rounds: int, cpus: str = "") -> dict[str, list]:
+    """Every reader once per round, rounds one after the other: the readers of one round see
+    the same state of this drifting machine, so per-round ratios compare like with like."""
+    results: dict[str, list] = {reader: [] for reader in readers}
+    for _ in range(rounds):
+        for reader in readers:
+            results[reader].append(run_reader(reader, path, cpus))
+    return results
+
+
+def rate(result: dict) -> float:
+    return result["events"] / result["seconds"] / 1e6
+
+
+def paired(results: dict[str, list]) -> str:
+    """How often, and by what median factor, ours beat the fastest peer of the same round."""
+    import numpy as np
+
+    peers = [r for r in results if r != "ours"]
+    if not peers or "ours" not in results:
+        return ""
+    ratios = [rate(ours) / max(rate(results[p][k]) for p in peers)
+              for k, ours in enumerate(results["ours"])]
+    wins = sum(r > 1 for r in ratios)
+    return (f"ours / fastest peer per round: median {np.median(ratios):.2f}x, "
+            f"range {min(ratios):.2f}-{max(ratios):.2f}x, ours faster in {wins} of "
+            f"{len(ratios)} rounds")
 
 
 def write_tiled(path: Path, n_events: int) -> int:
@@ -222,7 +249,8 @@ def main() -> None:
                         help="events of the memory-flatness file (0: skip)")
     parser.add_argument("--big-formats", default="aedat2,aedat3,npy",
                         help="formats of the big file")
-    parser.add_argument("--repeat", type=int, default=2)
+    parser.add_argument("--repeat", type=int, default=5,
+                        help="rounds: every reader of a format once per round (interleaved)")
     parser.add_argument("--workdir", type=Path, default=None)
     parser.add_argument("--sections", default="readers,writers",
                         help="comma-separated: readers, writers")
@@ -238,18 +266,18 @@ def main() -> None:
 
     sections = set(args.sections.split(","))
     work = Path(tempfile.mkdtemp(prefix="evgrasp_bench_", dir=args.workdir))
-    rows, writer_rows = [], []
+    rows, writer_rows, pairs = [], [], []
     t_bench = time.perf_counter()
     try:
         print(f"machine: {machine()}\nlibraries: {versions()}\n", file=sys.stderr)
         if "writers" in sections:
-            writer_rows = bench_writers(work, args.events, args.repeat)
+            writer_rows = bench_writers(work, args.events, min(args.repeat, 2))
         # ours on a copy of the real recording: the memory floor
         formats = [f for f in args.formats.split(",") if f] if "readers" in sections else []
         for fmt in formats:
             path = work / f"real{EXT[fmt]}"
             write_tiled(path, 1)
-            rows.append((fmt, "ours", run_reader("ours", path, 1, args.cpus),
+            rows.append((fmt, "ours", [run_reader("ours", path, args.cpus)],
                          path.stat().st_size))
             path.unlink()
         for fmt in formats:
@@ -259,11 +287,12 @@ def main() -> None:
             n = write_tiled(path, args.events)
             print(f"wrote {n:,} events as {fmt} in {time.perf_counter() - t0:.1f} s",
                   file=sys.stderr)
+            results = run_rounds(readers, path, args.repeat, args.cpus)
             for reader in readers:
-                r = run_reader(reader, path, args.repeat, args.cpus)
-                rows.append((fmt, reader, r, path.stat().st_size))
-                print(f"  {reader}: {r['events'] / r['seconds'] / 1e6:.1f} M ev/s, "
-                      f"{r['peak_mb']:.0f} MB", file=sys.stderr)
+                rows.append((fmt, reader, results[reader], path.stat().st_size))
+                print(f"  {reader}: " + ", ".join(f"{rate(r):.1f}" for r in results[reader])
+                      + " M ev/s", file=sys.stderr)
+            pairs.append((fmt, paired(results)))
             path.unlink()
         big = [f for f in args.big_formats.split(",") if f] if args.big else []
         for fmt in big if "readers" in sections else []:
@@ -272,7 +301,7 @@ def main() -> None:
             n = write_tiled(path, args.big)
             print(f"wrote {n:,} events as {fmt} in {time.perf_counter() - t0:.1f} s",
                   file=sys.stderr)
-            rows.append((fmt, "ours", run_reader("ours", path, 1, args.cpus),
+            rows.append((fmt, "ours", [run_reader("ours", path, args.cpus)],
                          path.stat().st_size))
             path.unlink()
     finally:
@@ -291,14 +320,21 @@ def main() -> None:
         print()
     if not rows:
         return
-    print("| format | reader | events | file MB | s | CPU s | M events/s | peak RSS MB | "
-          "RSS growth MB |")
-    print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
-    for fmt, reader, r, size in rows:
-        print(f"| {fmt} | {reader} | {r['events']:,} | {size / 1e6:.0f} | {r['seconds']:.2f} | "
-              f"{r['cpu_s']:.2f} | {r['events'] / r['seconds'] / 1e6:.1f} | "
-              f"{r['peak_mb']:.0f} | {r['peak_mb'] - r['base_mb']:.0f} |")
+    import numpy as np
 
+    print("| format | reader | events | file MB | s (best) | CPU s | M events/s (best) | "
+          "M events/s (median) | peak RSS MB | RSS growth MB |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for fmt, reader, results, size in rows:
+        r = min(results, key=lambda x: x["seconds"])
+        print(f"| {fmt} | {reader} | {r['events']:,} | {size / 1e6:.0f} | {r['seconds']:.2f} | "
+              f"{r['cpu_s']:.2f} | {rate(r):.1f} | {np.median([rate(x) for x in results]):.1f} | "
+              f"{r['peak_mb']:.0f} | {r['peak_mb'] - r['base_mb']:.0f} |")
+    if pairs:
+        print()
+        for fmt, line in pairs:
+            if line:
+                print(f"- {fmt}: {line}")
 
 if __name__ == "__main__":
     main()
