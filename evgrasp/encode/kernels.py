@@ -95,6 +95,119 @@ def _close_window(slot, w_start, window, n_touched, touched, t_last, count, out_
                 out_frame[ch_sae, p] = np.uint8(min(max(np.rint(255.0 * d / window), 0.0), 255.0))
 
 
+@nb.njit(inline="always")
+def _lif_update(ti, tl, p, xi, yi, v, width, height, leak_per_us, weight, threshold, radius):
+    """The LIF neuron of pixel ``p`` for an event at ``ti``: SPIKE when it fired (and reset
+    its neighbourhood), else 0."""
+    pu = np.uint64(p)
+    vp = v[pu]
+    if ti > tl:
+        vp -= leak_per_us * (ti - tl)
+        vp = vp if vp > 0.0 else 0.0
+    vp += weight
+    spike = 0
+    if vp > threshold:
+        spike = SPIKE
+        if radius == 2 and 2 <= xi < width - 2 and 2 <= yi < height - 2:
+            row = p - 2 * width - 2  # the default 5 x 5 square, unclipped: fixed loops
+            for _ in range(5):
+                for dx in range(5):
+                    v[np.uint64(row + dx)] = 0.0
+                row += width
+        else:
+            x_lo = max(xi - radius, 0)
+            x_hi = min(xi + radius + 1, width)
+            for yy in range(max(yi - radius, 0), min(yi + radius + 1, height)):
+                row = yy * width
+                for xx in range(x_lo, x_hi):
+                    v[row + xx] = 0.0
+    else:
+        v[pu] = vp
+    return spike
+
+
+@nb.njit(cache=True, nogil=True)
+def _segment_one_slot(t, x, y, i, w_end, ws0, t0, wm, late, t_last, v, count0, touched0, nt0,
+                      width, height, do_lif, leak_per_us, weight, threshold, radius):
+    """Events from ``i`` up to the first at or after ``w_end``, one open window (stride ==
+    window); returns (that event's index, watermark, late events, touched pixels)."""
+    n_ev = t.shape[0]
+    while i < n_ev:
+        ti = t[i]
+        if ti >= w_end:
+            break
+        i += 1
+        if ti < t0:
+            continue
+        late += ti < wm
+        wm = max(wm, ti)
+        xi = np.int64(x[i - 1])
+        yi = np.int64(y[i - 1])
+        p = yi * width + xi
+        pu = np.uint64(p)  # unsigned index: no negative-index wraparound per access
+        tl = t_last[pu]
+        inc = 1  # added to the pixel's count word: one event, and SPIKE more for a spike
+        if do_lif:
+            inc += _lif_update(ti, tl, p, xi, yi, v, width, height, leak_per_us, weight,
+                               threshold, radius)
+        t_last[pu] = max(tl, ti)
+        if ti >= ws0:  # ti < ws0 + window: the windows before ti are closed
+            c = count0[pu]
+            touched0[np.uint64(nt0)] = p  # kept only if the pixel's first event (branchless)
+            nt0 += c == 0
+            count0[pu] = c + inc
+    return i, wm, late, nt0
+
+
+@nb.njit(cache=True, nogil=True)
+def _segment_slots(t, x, y, i, w_end, ws0, slot0, window, stride, t0, wm, late, t_last, v,
+                   count, touched, n_touched, width, height, do_lif, leak_per_us, weight,
+                   threshold, radius):
+    """As :func:`_segment_one_slot` for overlapping windows (several open slots).
+
+    The per-event lines before the slot loop repeat those of :func:`_segment_one_slot` on
+    purpose: moving them into an inlined helper that returns (pixel, increment) made Numba's
+    code 2.5x slower (measured); ``_lif_update``, with one scalar result, inlines cleanly.
+    """
+    n_ev = t.shape[0]
+    n_slots = count.shape[0]
+    while i < n_ev:
+        ti = t[i]
+        if ti >= w_end:
+            break
+        i += 1
+        if ti < t0:
+            continue
+        late += ti < wm
+        wm = max(wm, ti)
+        xi = np.int64(x[i - 1])
+        yi = np.int64(y[i - 1])
+        p = yi * width + xi
+        pu = np.uint64(p)
+        tl = t_last[pu]
+        inc = 1
+        if do_lif:
+            inc += _lif_update(ti, tl, p, xi, yi, v, width, height, leak_per_us, weight,
+                               threshold, radius)
+        t_last[pu] = max(tl, ti)
+        ws = ws0
+        s = slot0
+        for _ in range(n_slots):
+            if ws > ti:
+                break
+            if ti < ws + window:
+                c = count[s, pu]
+                nt = n_touched[s]
+                touched[s, nt] = p
+                n_touched[s] = nt + (c == 0)
+                count[s, pu] = c + inc
+            ws += stride
+            s += 1
+            if s == n_slots:
+                s = 0
+    return i, wm, late
+
+
 @nb.njit(cache=True, nogil=True)
 def encode_chunk(t, x, y, start, stop_t, state, t_last, v, count, touched, n_touched,
                  out, out_t_start, width, height, window, stride,
@@ -106,6 +219,10 @@ def encode_chunk(t, x, y, start, stop_t, state, t_last, v, count, touched, n_tou
     call returns early, before event ``i``, when ``out`` is full: call again from ``i``. With
     no events left, windows starting before ``stop_t`` are closed too (end of stream). Pixel
     coordinates must lie inside the sensor (the caller checks them).
+
+    The events between two window ends go through one call of a segment function whose loop
+    has no call in it (closing a window is one), which lets LLVM keep the loop's state in
+    registers.
     """
     n_slots = count.shape[0]
     cap = out.shape[0]
@@ -118,92 +235,39 @@ def encode_chunk(t, x, y, start, stop_t, state, t_last, v, count, touched, n_tou
     ws0 = t0 + k_next * stride
     n_out = 0
     n_ev = t.shape[0]
-    count0 = count[0]
-    touched0 = touched[0]
-    nt0 = n_touched[0]
     w_end = ws0 + window
-    for i in range(start, n_ev):
-        ti = t[i]
-        if ti >= w_end:  # rare: close the windows that end at or before ti
-            if n_slots == 1:
-                n_touched[0] = nt0
-            while w_end <= ti:
-                if n_out == cap:
-                    state[S_NEXT] = k_next
-                    state[S_WATERMARK] = wm
-                    state[S_LATE] = late
-                    return i, n_out
-                _close_window(slot0, ws0, window, n_touched[slot0], touched, t_last, count,
-                              out[n_out], ch_freq, ch_sae, ch_lif, lut_tanh, lut_sae)
-                n_touched[slot0] = 0
-                out_t_start[n_out] = ws0
-                n_out += 1
-                k_next += 1
-                ws0 += stride
-                w_end += stride
-                slot0 += 1
-                if slot0 == n_slots:
-                    slot0 = 0
-            nt0 = n_touched[0]
-        if ti < t0:
-            continue
-        late += ti < wm
-        wm = max(wm, ti)
-        xi = np.int64(x[i])
-        yi = np.int64(y[i])
-        p = yi * width + xi
-        pu = np.uint64(p)  # unsigned index: no negative-index wraparound per access
-        tl = t_last[pu]
-        inc = 1  # added to the pixel's count word: one event, and SPIKE more for a spike
-        if do_lif:
-            vp = v[pu]
-            if ti > tl:
-                vp -= leak_per_us * (ti - tl)
-                vp = vp if vp > 0.0 else 0.0
-            vp += weight
-            if vp > threshold:
-                inc += SPIKE
-                if radius == 2 and 2 <= xi < width - 2 and 2 <= yi < height - 2:
-                    row = p - 2 * width - 2  # the default 5 x 5 square, unclipped: fixed loops
-                    for _ in range(5):
-                        for dx in range(5):
-                            v[np.uint64(row + dx)] = 0.0
-                        row += width
-                else:
-                    x_lo = max(xi - radius, 0)
-                    x_hi = min(xi + radius + 1, width)
-                    for yy in range(max(yi - radius, 0), min(yi + radius + 1, height)):
-                        row = yy * width
-                        for xx in range(x_lo, x_hi):
-                            v[row + xx] = 0.0
-            else:
-                v[pu] = vp
-        t_last[pu] = max(tl, ti)
+    i = start
+    while True:
         if n_slots == 1:
-            # one open window, and ti < ws0 + window once the windows before ti are closed
-            if ti >= ws0:
-                c = count0[pu]
-                touched0[np.uint64(nt0)] = p  # kept only if the pixel's first event (branchless)
-                nt0 += c == 0
-                count0[pu] = c + inc
+            i, wm, late, nt0 = _segment_one_slot(
+                t, x, y, i, w_end, ws0, t0, wm, late, t_last, v, count[0], touched[0],
+                n_touched[0], width, height, do_lif, leak_per_us, weight, threshold, radius)
+            n_touched[0] = nt0
         else:
-            ws = ws0
-            s = slot0
-            for _ in range(n_slots):
-                if ws > ti:
-                    break
-                if ti < ws + window:
-                    c = count[s, pu]
-                    nt = n_touched[s]
-                    touched[s, nt] = p
-                    n_touched[s] = nt + (c == 0)
-                    count[s, pu] = c + inc
-                ws += stride
-                s += 1
-                if s == n_slots:
-                    s = 0
-    if n_slots == 1:
-        n_touched[0] = nt0
+            i, wm, late = _segment_slots(
+                t, x, y, i, w_end, ws0, slot0, window, stride, t0, wm, late, t_last, v, count,
+                touched, n_touched, width, height, do_lif, leak_per_us, weight, threshold,
+                radius)
+        if i == n_ev:
+            break
+        ti = t[i]  # >= w_end: close the windows that end at or before ti
+        while w_end <= ti:
+            if n_out == cap:
+                state[S_NEXT] = k_next
+                state[S_WATERMARK] = wm
+                state[S_LATE] = late
+                return i, n_out
+            _close_window(slot0, ws0, window, n_touched[slot0], touched, t_last, count,
+                          out[n_out], ch_freq, ch_sae, ch_lif, lut_tanh, lut_sae)
+            n_touched[slot0] = 0
+            out_t_start[n_out] = ws0
+            n_out += 1
+            k_next += 1
+            ws0 += stride
+            w_end += stride
+            slot0 += 1
+            if slot0 == n_slots:
+                slot0 = 0
     while ws0 < stop_t and n_out < cap:
         _close_window(slot0, ws0, window, n_touched[slot0], touched, t_last, count,
                       out[n_out], ch_freq, ch_sae, ch_lif, lut_tanh, lut_sae)
