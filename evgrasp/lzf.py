@@ -31,6 +31,15 @@ MAX_REF = (1 << 8) + (1 << 3)  # 264
 U = np.uint64  # array indices as unsigned: Numba then skips the negative-index wraparound
 
 
+@nb.njit(inline="always")
+def _load8(a, at):
+    """8 bytes of ``a`` from ``at`` as one integer (LLVM makes it one unaligned load)."""
+    v = np.uint64(0)
+    for k in range(8):
+        v |= np.uint64(a[U(at + k)]) << U(8 * k)
+    return v
+
+
 @nb.njit(cache=True, nogil=True)
 def compress_into(src: np.ndarray, dst: np.ndarray, table: np.ndarray) -> int:
     """Compress ``src`` (uint8) into ``dst``; the size written, or 0 if it does not fit.
@@ -62,6 +71,8 @@ def compress_into(src: np.ndarray, dst: np.ndarray, table: np.ndarray) -> int:
         if match:
             end = min(n - i, MAX_REF)
             length = 3
+            while length + 8 <= end and _load8(src, ref + length) == _load8(src, i + length):
+                length += 8
             while length < end and src[U(ref + length)] == src[U(i + length)]:
                 length += 1
             if op + 3 > cap:
