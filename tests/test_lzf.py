@@ -45,6 +45,13 @@ def _cases() -> dict[str, np.ndarray]:
         "repeats far apart": np.tile(rng.integers(0, 256, 5000), 4).astype(np.uint8),
         "short": np.full(10, 3, np.uint8),
         "literal runs of 32": np.tile(np.arange(64, dtype=np.uint8), 40),
+        # zero runs of every length 3..40 between single values: matches ending at every
+        # offset of the 8-byte comparison
+        "runs of every length": np.concatenate(
+            [np.r_[np.zeros(k, np.uint8), np.uint8(k)] for k in range(3, 41)] * 20),
+        # long random stretches (the search then skips positions) between long zero runs
+        "noise then zeros": np.concatenate(
+            [rng.integers(0, 256, 3000), np.zeros(3000, np.int64)] * 10).astype(np.uint8),
     }
 
 
