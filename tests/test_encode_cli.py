@@ -109,14 +109,15 @@ def test_directory_input_in_parallel_is_identical(tmp_path):
     write_labels_csv(data / "c_take.csv", np.array([4 * 10**6 + 40_000]), ["cup"], RECT[None])
     write_labels_csv(data / "a_take.csv", np.array([3 * 10**6 + 20_000]), ["mug"], RECT[None])
     outs = []
-    for jobs in (1, 3):
+    for jobs in (1, 3, None):  # None: the default, one process per usable core
         out = tmp_path / f"o{jobs}.h5"
-        run_cli("encode", data, out, "--jobs", jobs, "--quiet", check=True)
+        run_cli("encode", data, out, *(["--jobs", jobs] if jobs else []), "--quiet", check=True)
         outs.append(out)
-    with h5py.File(outs[0]) as f1, h5py.File(outs[1]) as f3:
+    with h5py.File(outs[0]) as f1, h5py.File(outs[1]) as f3, h5py.File(outs[2]) as fd:
         for key in ("frames", "t_start_us", "t_end_us", "recording", "labels/class_id",
                     "labels/bbox", "labels/grasps", "labels/grasp_offsets"):
             np.testing.assert_array_equal(f1[key][:], f3[key][:])
+            np.testing.assert_array_equal(f1[key][:], fd[key][:])
         assert [os.path.basename(s) for s in f1.attrs["sources"]] == \
             ["a_take.npy", "b_take.aedat4", "c_take.aedat"]
         assert list(f1.attrs["classes"]) == ["mug", "cup"]

@@ -40,8 +40,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     labels.add_argument("--no-labels", action="store_true", help="attach no labels")
     enc.add_argument("--label-tolerance-ms", type=float, default=20.0,
                      help="latest label at most this long before a window's end (default 20)")
-    enc.add_argument("--jobs", type=int, default=1, metavar="N",
-                     help="recordings of a directory encoded in N processes (default 1)")
+    enc.add_argument("--jobs", type=int, default=None, metavar="N",
+                     help="recordings of a directory encoded in N processes (default: one per "
+                          "usable core, at most one per recording)")
     enc.add_argument("--chunk", type=int, default=1_000_000, metavar="N",
                      help="events read per chunk (memory bound; default 1000000)")
     enc.add_argument("--force", action="store_true", help="overwrite OUTPUT if it exists")

@@ -21,7 +21,7 @@ from evgrasp.encode.stream import StreamEncoder
 from evgrasp.errors import EvgraspError, FormatError
 from evgrasp.framesfile import FramesWriter, read_compressed
 from evgrasp.labels import DEFAULT_TOLERANCE_US, GraspLabels, read_classes_txt, read_labels_csv
-from evgrasp.utils import atomic_output, prefetch
+from evgrasp.utils import atomic_output, prefetch, usable_cores
 
 #: extensions of the recordings taken from a directory INPUT
 RECORDING_EXTENSIONS = (".aedat", ".aedat3", ".aedat4", ".npy")
@@ -172,25 +172,27 @@ def encode_file(input_path: str | os.PathLike, output_path: str | os.PathLike,
                 cfg: EncoderConfig | None = None,
                 labels: str | os.PathLike | None | Literal["auto"] = "auto",
                 label_tolerance_us: int = DEFAULT_TOLERANCE_US, force: bool = False,
-                jobs: int = 1, progress: bool = False,
+                jobs: int | None = None, progress: bool = False,
                 chunk_events: int = CHUNK_EVENTS) -> EncodeSummary:
     """Encode a recording, or every recording of a directory, into one frames file.
 
     ``labels="auto"`` takes ``NAME.csv`` beside each recording when present; a path names the
     CSV of a single recording; None attaches none. A ``classes.txt`` beside the recording (in
     the directory) fixes the class order. ``jobs`` > 1 encodes the recordings of a directory
-    in parallel processes; the output is identical for any ``jobs``. The output appears only
+    in parallel processes (None: one per usable core, at most one per recording); the output is
+    identical for any ``jobs``. The output appears only
     when complete (temporary file renamed).
     """
     cfg = cfg or EncoderConfig()
     if label_tolerance_us < 0:
         raise EvgraspError(f"label tolerance must not be negative, not {label_tolerance_us} us")
-    if jobs < 1:
+    if jobs is not None and jobs < 1:
         raise EvgraspError(f"--jobs must be at least 1, not {jobs}")
     started = time.perf_counter()
     input_path, output_path = Path(input_path), Path(output_path)
     pairs, classes = _plan(input_path, labels)
     sources = _open_sources(pairs, classes)
+    jobs = min(usable_cores(), len(sources)) if jobs is None else jobs
     summary = EncodeSummary(output_path)
     attrs = {**cfg.to_attrs(), "label_tolerance_us": int(label_tolerance_us)}
     bar = _progress_bar(progress)
