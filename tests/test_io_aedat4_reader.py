@@ -219,6 +219,25 @@ def test_truncated_at_several_points(tmp_path, davis346_aedat4):
             assert "ends inside a packet" in message and rec.stats["dropped_bytes"] > 0
 
 
+@pytest.mark.parametrize("threads", [1, 2])
+def test_the_first_damage_in_file_order_is_reported(tmp_path, threads):
+    """A corrupt packet body and, two packets later, a damaged packet header: the packets are
+    read ahead, but the error is the first one in the file, after the events before it."""
+    ev = make_events(400, seed=8)
+    path = tmp_path / "two.aedat4"
+    offsets = craft(path, [(0, ev[k * 100:(k + 1) * 100]) for k in range(4)])
+    data = bytearray(path.read_bytes())
+    data[offsets[1] + 8 + 12] ^= 0xFF  # inside packet 1's LZ4 frame (after its header)
+    struct.pack_into("<i", data, offsets[3] + 4, -5)  # packet 3's size
+    path.write_bytes(bytes(data))
+    got = []
+    with pytest.raises(FormatError) as info:
+        for chunk in Aedat4Recording(path, threads=threads).chunks(100):
+            got.append(chunk)
+    assert info.value.offset == offsets[1], str(info.value)
+    assert Events.concat(got).equals(ev[:100])
+
+
 def test_no_data_table_reads_to_the_end(tmp_path):
     ev = make_events(120, seed=5)
     path = tmp_path / "n.aedat4"

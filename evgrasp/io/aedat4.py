@@ -116,18 +116,25 @@ class Aedat4Recording(Recording):
             pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
             pending: deque[tuple[Future | None, tuple]] = deque()
             ahead = 0
+            walk_error = None
             try:
-                for item in self._walk(fd):
-                    future = None
-                    if item[0] == "packet":
-                        future = pool.submit(job, *item[1:]) if pool else _done(job, *item[1:])
-                        ahead += item[2]
-                    pending.append((future, item))
-                    while pending and (len(pending) > 2 * self.threads
-                                       or ahead > READ_AHEAD_BYTES):
-                        ahead -= yield from self._handle(*pending.popleft(), sink)
+                try:
+                    for item in self._walk(fd):
+                        future = None
+                        if item[0] == "packet":
+                            future = (pool.submit(job, *item[1:]) if pool
+                                      else _done(job, *item[1:]))
+                            ahead += item[2]
+                        pending.append((future, item))
+                        while pending and (len(pending) > 2 * self.threads
+                                           or ahead > READ_AHEAD_BYTES):
+                            ahead -= yield from self._handle(*pending.popleft(), sink)
+                except FormatError as exc:  # a damaged packet header ahead of the consumer:
+                    walk_error = exc        # the packets before it come first, and their errors
                 while pending:
                     yield from self._handle(*pending.popleft(), sink)
+                if walk_error is not None:
+                    raise walk_error
             finally:
                 if pool:
                     pool.shutdown(wait=True, cancel_futures=True)
