@@ -67,3 +67,27 @@ def test_truncated_tail_is_a_warning_not_an_error(davis346_aedat4, tmp_path):
     assert json.loads(proc.stdout)["events"] == 117_666
     assert proc.stderr.startswith("evgrasp: warning:") and "dropped 5 bytes" in proc.stderr
     assert run_cli("info", "--quiet", out, check=True).stderr == ""
+
+
+def test_cli_start_up_hides_scipy_from_numba_only_while_numba_loads():
+    """The command imports Numba without its SciPy checks (start-up time), yet SciPy imports
+    normally afterwards and our kernels compile without Numba's BLAS support."""
+    import subprocess
+    import sys
+
+    code = """
+import sys
+from evgrasp.cli import _numba_without_scipy
+_numba_without_scipy()
+assert "numba" in sys.modules and "scipy.linalg" not in sys.modules
+import numpy as np
+from evgrasp.encode import EncoderConfig, encode_events
+from evgrasp.events import Events
+ev = Events(np.arange(0, 50_000, 10), np.full(5000, 3), np.full(5000, 4), np.ones(5000), (8, 6))
+frames, _, _ = encode_events(ev, EncoderConfig())
+assert frames.shape[1:] == (3, 6, 8) and frames[0, 0, 4, 3] > 0
+import scipy.linalg
+assert abs(scipy.linalg.det(np.eye(3)) - 1.0) < 1e-12
+"""
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr

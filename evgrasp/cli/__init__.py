@@ -59,8 +59,31 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+def _numba_without_scipy() -> None:
+    """Import Numba without the SciPy imports it makes only to check versions and BLAS.
+
+    ``import numba`` imports ``scipy`` (a version check) and its first compiled call imports
+    ``scipy.linalg.cython_blas`` (to know whether ``np.dot`` can compile): 0.15-0.3 s of every
+    command's start-up here, for features no evgrasp kernel uses. Both are hidden while Numba
+    loads, then visible again, so SciPy still imports normally later in the process (Lightning
+    and torchmetrics may use it); only Numba's own BLAS support (``np.dot`` in user kernels) is
+    off in the ``evgrasp`` command's process. The library (``import evgrasp``) does not do this.
+    """
+    if "numba" in sys.modules or "scipy" in sys.modules:
+        return
+    for hidden, module in (("scipy", "numba"), ("scipy.linalg.cython_blas", "numba.np.arraymath")):
+        sys.modules[hidden] = None  # type: ignore[assignment]  # "import hidden" raises ImportError
+        try:
+            importlib.import_module(module)
+        except ImportError:
+            pass  # no Numba: the command that needs it says so
+        finally:
+            del sys.modules[hidden]
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    _numba_without_scipy()
     try:
         if argv and argv[0] in LIGHTNING_COMMANDS:
             from evgrasp.cli.train import run_lightning
