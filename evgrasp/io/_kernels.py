@@ -35,7 +35,11 @@ def _check_event(i, ti, xi, yi, width, height, prev, bad, n_back, worst, worst_i
 
 @nb.njit(inline="always")
 def _outside(xi, yi, width, height):
-    """1 when (xi, yi) lies outside the sensor; unsigned compares, no branch."""
+    """1 when (xi, yi) lies outside the sensor; unsigned compares, no branch.
+
+    The three copy kernels below repeat the four lines of the branch-free checks around this
+    call: an inlined helper returning the (outside, steps back, worst) tuple instead was 10-20 %
+    slower (measured on DV packets)."""
     return (np.uint64(np.int64(xi)) >= np.uint64(width)) | (np.uint64(np.int64(yi))
                                                              >= np.uint64(height))
 
