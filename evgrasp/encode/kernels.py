@@ -95,6 +95,18 @@ def _close_window(slot, w_start, window, n_touched, touched, t_last, count, out_
                 out_frame[ch_sae, p] = np.uint8(min(max(np.rint(255.0 * d / window), 0.0), 255.0))
 
 
+@nb.njit(cache=True, nogil=True)
+def _close_next(k, t0, window, stride, n_touched, touched, t_last, count, out, out_t_start,
+                n_out, ch_freq, ch_sae, ch_lif, lut_tanh, lut_sae):
+    """Close window ``k`` (slot ``k % n_slots``) into ``out[n_out]`` and free its slot."""
+    slot = k % count.shape[0]
+    w_start = t0 + k * stride
+    _close_window(slot, w_start, window, n_touched[slot], touched, t_last, count, out[n_out],
+                  ch_freq, ch_sae, ch_lif, lut_tanh, lut_sae)
+    n_touched[slot] = 0
+    out_t_start[n_out] = w_start
+
+
 @nb.njit(inline="always")
 def _lif_update(ti, tl, p, xi, yi, v, width, height, leak_per_us, weight, threshold, radius):
     """The LIF neuron of pixel ``p`` for an event at ``ti``: SPIKE when it fired (and reset
@@ -228,58 +240,42 @@ def encode_chunk(t, x, y, start, stop_t, state, t_last, v, count, touched, n_tou
     cap = out.shape[0]
     do_lif = ch_lif >= 0
     t0 = state[S_T0]
-    k_next = state[S_NEXT]
+    k_next = state[S_NEXT]  # the next window to close; its start, end and slot follow from it
     wm = state[S_WATERMARK]
     late = state[S_LATE]
-    slot0 = k_next % n_slots
-    ws0 = t0 + k_next * stride
     n_out = 0
     n_ev = t.shape[0]
-    w_end = ws0 + window
     i = start
     while True:
+        ws0 = t0 + k_next * stride
+        slot0 = k_next % n_slots
         if n_slots == 1:
             i, wm, late, nt0 = _segment_one_slot(
-                t, x, y, i, w_end, ws0, t0, wm, late, t_last, v, count[0], touched[0],
+                t, x, y, i, ws0 + window, ws0, t0, wm, late, t_last, v, count[0], touched[0],
                 n_touched[0], width, height, do_lif, leak_per_us, weight, threshold, radius)
             n_touched[0] = nt0
         else:
             i, wm, late = _segment_slots(
-                t, x, y, i, w_end, ws0, slot0, window, stride, t0, wm, late, t_last, v, count,
-                touched, n_touched, width, height, do_lif, leak_per_us, weight, threshold,
-                radius)
+                t, x, y, i, ws0 + window, ws0, slot0, window, stride, t0, wm, late, t_last, v,
+                count, touched, n_touched, width, height, do_lif, leak_per_us, weight,
+                threshold, radius)
         if i == n_ev:
             break
-        ti = t[i]  # >= w_end: close the windows that end at or before ti
-        while w_end <= ti:
-            if n_out == cap:
-                state[S_NEXT] = k_next
-                state[S_WATERMARK] = wm
-                state[S_LATE] = late
-                return i, n_out
-            _close_window(slot0, ws0, window, n_touched[slot0], touched, t_last, count,
-                          out[n_out], ch_freq, ch_sae, ch_lif, lut_tanh, lut_sae)
-            n_touched[slot0] = 0
-            out_t_start[n_out] = ws0
+        ti = t[i]  # >= the window's end: close the windows that end at or before ti
+        while n_out < cap and t0 + k_next * stride + window <= ti:
+            _close_next(k_next, t0, window, stride, n_touched, touched, t_last, count, out,
+                        out_t_start, n_out, ch_freq, ch_sae, ch_lif, lut_tanh, lut_sae)
             n_out += 1
             k_next += 1
-            ws0 += stride
-            w_end += stride
-            slot0 += 1
-            if slot0 == n_slots:
-                slot0 = 0
-    while ws0 < stop_t and n_out < cap:
-        _close_window(slot0, ws0, window, n_touched[slot0], touched, t_last, count,
-                      out[n_out], ch_freq, ch_sae, ch_lif, lut_tanh, lut_sae)
-        n_touched[slot0] = 0
-        out_t_start[n_out] = ws0
-        n_out += 1
-        k_next += 1
-        ws0 += stride
-        slot0 += 1
-        if slot0 == n_slots:
-            slot0 = 0
+        if t0 + k_next * stride + window <= ti:
+            break  # ``out`` is full: the caller calls again from event i
+    if i == n_ev:  # end of the events: close the windows that start before stop_t
+        while n_out < cap and t0 + k_next * stride < stop_t:
+            _close_next(k_next, t0, window, stride, n_touched, touched, t_last, count, out,
+                        out_t_start, n_out, ch_freq, ch_sae, ch_lif, lut_tanh, lut_sae)
+            n_out += 1
+            k_next += 1
     state[S_NEXT] = k_next
     state[S_WATERMARK] = wm
     state[S_LATE] = late
-    return n_ev, n_out
+    return i, n_out
