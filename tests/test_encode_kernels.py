@@ -351,3 +351,48 @@ def test_real_recording_read_in_chunks(davis_events):
     parts.extend(enc.iter_flush())
     got = tuple(np.concatenate([p[i] for p in parts]) for i in range(3))
     assert_same(got, encode_events(davis_events, cfg))
+
+
+# ---------------------------------------------------------------- the compact kernel state
+
+@pytest.mark.parametrize("leak_per_ms", [0.0, 0.02])
+def test_streams_longer_than_int32_time_match_reference(leak_per_ms):
+    """``t_last`` starts as int32 microseconds since t0 and widens to int64 past 35.8 minutes,
+    also in the middle of a push and of an LIF neuron's history."""
+    rng = np.random.default_rng(5)
+    size = (9, 7)
+    limit = 1 << 31
+    n = 3_000
+    t = np.sort(np.concatenate([rng.integers(0, 5_000_000_000, n),
+                                limit - 2_000 + rng.integers(-3_000, 3_000, 400)]))
+    t[1::3] = t[0:-1:3] + 700  # pairs 0.7 ms apart: LIF spikes with the default leak
+    t.sort()
+    x = rng.integers(0, size[0], len(t))
+    y = rng.integers(0, size[1], len(t))
+    x[-500:], y[-500:] = 4, 3  # one busy neuron on both sides of the widening
+    ev = Events(t, x, y, np.ones(len(t)), size)
+    for cfg in (EncoderConfig(window_us=60_000_000, lif_leak_per_ms=leak_per_ms, lif_weight=0.5,
+                              lif_reset_radius=1),
+                EncoderConfig(window_us=90_000_000, stride_us=40_000_000,
+                              lif_leak_per_ms=leak_per_ms)):
+        want = reference_encode(ev, cfg)
+        assert want[0][..., 2, :, :].max() > 0  # some LIF spikes
+        enc = StreamEncoder(cfg, size)
+        assert_same(encode_events(ev, cfg), want)
+        cut = int(np.searchsorted(t, limit - 1_000))
+        assert_same(encode_in_chunks(ev, cfg, [cut, cut + 1], max_frames=2), want)
+        enc.push(ev)
+        assert enc._t_last.dtype == np.int64
+
+
+def test_counts_saturate_instead_of_overflowing():
+    """65,538 events and spikes of one pixel in one window: each half of the pixel's count
+    word stops at 65,535 (a wrapped count would read 2 and 3: values 194 and 231)."""
+    n = 65_538
+    ev = Events(np.arange(n) * 19_999 // n, np.full(n, 5), np.full(n, 6), np.ones(n), DAVIS)
+    cfg = EncoderConfig(lif_threshold=0.5, lif_reset_radius=0)  # every event spikes
+    frames, _, _ = encode_events(ev, cfg)
+    assert frames.shape[0] == 1
+    assert frames[0, :, 6, 5].tolist() == [255, 255, 255]  # SAE: the last event near the end
+    assert_same((frames, *encode_events(ev, cfg)[1:]), reference_encode(ev, cfg))
+    assert int(np.count_nonzero(frames[0])) == 3

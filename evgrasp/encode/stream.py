@@ -39,9 +39,9 @@ class StreamEncoder:
         self._t0_set = cfg.t0_us is not None
         if self._t0_set:
             self._start_at(int(cfg.t0_us))
-        self._t_last = np.full(n_pix, kernels.T_NEVER, np.int64)
+        self._t_last = np.full(n_pix, kernels.T_NEVER, np.int32)  # widened after 35 minutes
         self._v = np.zeros(n_pix, np.float64)
-        self._count = np.zeros((n_slots, n_pix), np.int64)
+        self._count = np.zeros((n_slots, n_pix), np.uint32)
         self._touched = np.zeros((n_slots, n_pix + 1), np.int32)
         self._n_touched = np.zeros(n_slots, np.int64)
         self._lut_tanh = kernels.tanh_lut()
@@ -98,8 +98,17 @@ class StreamEncoder:
             if n_out:
                 yield (out[:n_out].reshape(n_out, n_ch, h, w), out_t[:n_out].copy(),
                        out_t[:n_out] + cfg.window_us)
-            if n_out < cap:
+            if n_out == cap:
+                continue
+            if start == len(t):
                 break
+            self._widen()  # the kernel stopped before a window ending past int32 time
+
+    def _widen(self) -> None:
+        """Switch ``t_last`` to int64 (the stream now spans more than ``T32_LIMIT`` us)."""
+        if self._t_last.dtype == np.int64:
+            raise EvgraspError("event timestamps span more than 2**62 us")
+        self._t_last = self._t_last.astype(np.int64)
 
     def _check_pixels(self, x: np.ndarray, y: np.ndarray) -> None:
         w, h = self.sensor_size
