@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import threading
 from collections import deque
 from collections.abc import Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -86,10 +87,17 @@ def read_compressed(ds: h5py.Dataset, start: int, stop: int) -> list[tuple[bytes
     return out
 
 
+_scratch = threading.local()  # per compressing thread: the hash table and an output buffer
+
+
 def _compress_frame(frame: np.ndarray) -> tuple[bytes, int]:
     raw = np.ascontiguousarray(frame).reshape(-1)
-    dst = np.empty(max(raw.size - 1, 0), np.uint8)
-    size = lzf.compress_into(raw, dst, np.empty(1 << lzf.HLOG, np.int64))
+    room = max(raw.size - 1, 0)
+    dst = getattr(_scratch, "dst", None)
+    if dst is None or dst.size < room:
+        dst = _scratch.dst = np.empty(room, np.uint8)
+        _scratch.table = np.empty(1 << lzf.HLOG, np.int64)
+    size = lzf.compress_into(raw, dst[:room], _scratch.table)
     return (dst[:size].tobytes(), 0) if size else (raw.tobytes(), 1)
 
 
