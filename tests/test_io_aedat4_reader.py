@@ -83,16 +83,27 @@ def craft(path: Path, blocks: list[tuple[int, Events | bytes]], compression: int
     return offsets
 
 
+@pytest.fixture(params=["one_packet", "default"])
+def group_bytes(request, monkeypatch):
+    """Packets are decoded in groups of about GROUP_BYTES compressed bytes per thread; with
+    ``one_packet`` every packet is a group of its own, so steps and errors cross groups."""
+    from evgrasp.io import aedat4
+
+    if request.param == "one_packet":
+        monkeypatch.setattr(aedat4, "GROUP_BYTES", 1)
+    return request.param
+
+
 # event for event against dv-processing -------------------------------------------------
 
 @pytest.mark.parametrize("threads", [1, 3])
-def test_real_files_equal_dv_processing(davis346_aedat4, dvxplorer_aedat4, threads):
+def test_real_files_equal_dv_processing(davis346_aedat4, dvxplorer_aedat4, threads, group_bytes):
     for path, n_other in ((davis346_aedat4, 27), (dvxplorer_aedat4, 59)):
         theirs = dv_events(path)
         rec = Aedat4Recording(path, threads=threads)
         for max_events in (7, 1000, 10**12):
             chunks = list(rec.chunks(max_events))
-            assert all(len(c) == max_events for c in chunks[:-1])
+            assert all(0 < len(c) <= max_events for c in chunks)
             assert_same(Events.concat(chunks), theirs)
             assert rec.stats["events"] == len(theirs) and rec.stats["backwards_steps"] == 0
         # frames, IMU and trigger packets are skipped unread
@@ -136,21 +147,23 @@ def test_dv_processing_writer_with_frames_imu_and_triggers(tmp_path, compression
         assert rec.stats["skipped_other_streams"] >= 6
 
 
-def test_chunking_does_not_change_the_events(tmp_path):
+def test_chunking_does_not_change_the_events(tmp_path, group_bytes):
     ev = make_events(300, seed=3)
     path = tmp_path / "c.aedat4"
     craft(path, [(0, ev[:100]), (1, b"other stream"), (0, ev[100:101]), (0, ev[101:])])
     rec = open_recording(path)
     for max_events in (1, 7, 1000, 10**12):
         sizes = [len(c) for c in rec.chunks(max_events)]
-        assert sum(sizes) == 300 and max(sizes) == min(max_events, 300)
+        assert sum(sizes) == 300 and 0 < min(sizes) and max(sizes) <= max_events
+        if group_bytes == "default":  # one group: chunks of exactly max_events but the last
+            assert sizes[:-1] == [max_events] * (len(sizes) - 1)
         assert Events.concat(rec.chunks(max_events)).equals(ev)
         assert rec.stats["events"] == 300 and rec.stats["skipped_other_streams"] == 1
 
 
 # time order and coordinates -------------------------------------------------------------
 
-def test_backwards_steps_counted_within_and_across_packets(tmp_path):
+def test_backwards_steps_counted_within_and_across_packets(tmp_path, group_bytes):
     t = np.array([100, 200, 150, 300, 290, 400, 395, 500])
     ev = Events(t, [1] * 8, [2] * 8, [1, 0] * 4, SIZE)
     path = tmp_path / "b.aedat4"
@@ -167,7 +180,7 @@ def test_backwards_steps_counted_within_and_across_packets(tmp_path):
     assert info.value.offset == offsets[1]
 
 
-def test_coordinate_outside_the_sensor_names_the_packet(tmp_path):
+def test_coordinate_outside_the_sensor_names_the_packet(tmp_path, group_bytes):
     ev = make_events(50, seed=4)
     bad = Events(ev.t, np.where(np.arange(50) == 17, 346, ev.x), ev.y, ev.p, SIZE)
     for compression in (0, 1):
@@ -192,7 +205,7 @@ def test_the_flip_that_hangs_dv_processing_is_one_clear_error(tmp_path, davis346
     assert info.value.offset == 3226 and len(str(info.value).splitlines()) == 1
 
 
-def test_truncated_at_several_points(tmp_path, davis346_aedat4):
+def test_truncated_at_several_points(tmp_path, group_bytes, davis346_aedat4):
     data = davis346_aedat4.read_bytes()
     full = read_events(davis346_aedat4)
     walk = packets(data)
@@ -220,7 +233,7 @@ def test_truncated_at_several_points(tmp_path, davis346_aedat4):
 
 
 @pytest.mark.parametrize("threads", [1, 2])
-def test_the_first_damage_in_file_order_is_reported(tmp_path, threads):
+def test_the_first_damage_in_file_order_is_reported(tmp_path, group_bytes, threads):
     """A corrupt packet body and, two packets later, a damaged packet header: the packets are
     read ahead, but the error is the first one in the file, after the events before it."""
     ev = make_events(400, seed=8)
