@@ -70,7 +70,7 @@ def best_of(fn, repeat: int) -> float:
 
 def bench_ours(ev: Events, channels: tuple[str, ...], repeat: int) -> float:
     """The fused kernel as `evgrasp encode` drives it: StreamEncoder hands out the frames in
-    batches of at most 64 (a new array each), which are dropped here."""
+    batches of at most `MAX_FRAMES_PER_CALL` (a new array each), which are dropped here."""
     cfg = EncoderConfig(channels=channels)
     encode_events(ev[:1000], cfg)  # compile / load the cache outside the timing
 

@@ -13,8 +13,10 @@ from evgrasp.events import Events
 
 Frames = tuple[np.ndarray, np.ndarray, np.ndarray]
 
-#: frames one kernel call writes at most (bounds memory however long an empty gap is)
-MAX_FRAMES_PER_CALL = 64
+#: frames one kernel call writes at most: bounds memory however long an empty gap is, and a
+#: small batch (2 MB of 3-channel DAVIS346 frames) stays in cache while it is written
+#: (8 against 64: 6-11 % faster kernel, best of 8 interleaved rounds)
+MAX_FRAMES_PER_CALL = 8
 
 
 class StreamEncoder:
