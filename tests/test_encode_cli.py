@@ -133,6 +133,81 @@ def test_directory_input_in_parallel_is_identical(tmp_path):
                 f3["frames"].id.read_direct_chunk((i, 0, 0, 0))
 
 
+def _datasets(path) -> dict[str, np.ndarray]:
+    keys = ("frames", "t_start_us", "t_end_us", "recording", "labels/class_id", "labels/bbox")
+    with h5py.File(path) as f:
+        return {k: f[k][:] for k in keys} | {"sources": np.array(f.attrs["sources"])}
+
+
+def _damage(path) -> None:
+    """Move the last event of a .npy recording outside the 346 x 260 sensor (an error found
+    while encoding, not when the file is opened)."""
+    events = np.load(path, mmap_mode="r+")
+    events["x"][-1] = 400
+    events.flush()
+
+
+def _resumed(proc) -> int:
+    """The count in the summary line's "(N resumed from an interrupted run)", else 0."""
+    line = proc.stdout.strip().splitlines()[-1]
+    return int(line.split(" resumed from")[0].rsplit("(", 1)[1]) if " resumed from" in line else 0
+
+
+@pytest.mark.parametrize("jobs", ["1", "2"])
+def test_an_interrupted_directory_encode_resumes(tmp_path, jobs):
+    """A run that stops at a damaged recording keeps the finished ones; the same command run
+    again takes them as they are and encodes only the rest, with the output of a clean run."""
+    from evgrasp.encode.encode_file import parts_dir
+
+    data = tmp_path / "data"
+    data.mkdir()
+    for name, seed in (("a", 1), ("b", 2), ("c", 3), ("d", 4)):
+        make_recording(data / f"{name}.npy", seed, t_first=seed * 10**6)
+    clean = tmp_path / "clean.h5"
+    run_cli("encode", data, clean, "--jobs", jobs, check=True)
+    assert not parts_dir(clean).exists()
+
+    good = (data / "c.npy").read_bytes()
+    _damage(data / "c.npy")
+    out = tmp_path / "o.h5"
+    assert_clean_error(run_cli("encode", data, out, "--jobs", jobs), "c.npy", "outside")
+    assert not out.exists()
+    kept = sorted(parts_dir(out).glob("*.h5"))
+    assert len(kept) >= 2  # a and b at least (with 2 jobs d may be finished too)
+
+    (data / "c.npy").write_bytes(good)
+    again = run_cli("encode", data, out, "--jobs", jobs, check=True)
+    assert _resumed(again) == len(kept)
+    assert not parts_dir(out).exists()
+    got, want = _datasets(out), _datasets(clean)
+    for key in want:
+        np.testing.assert_array_equal(got[key], want[key], err_msg=key)
+
+
+def test_resumed_parts_must_match_the_recording_and_the_settings(tmp_path):
+    from evgrasp.encode.encode_file import parts_dir
+
+    data = tmp_path / "data"
+    data.mkdir()
+    make_recording(data / "a.npy", 1)
+    make_recording(data / "b.npy", 2, t_first=10**6)
+    make_recording(data / "z.npy", 3)
+    _damage(data / "z.npy")
+    out = tmp_path / "o.h5"
+    assert_clean_error(run_cli("encode", data, out, "--jobs", "1"), "z.npy")
+    assert len(list(parts_dir(out).glob("*.h5"))) == 2
+    (data / "z.npy").unlink()
+    (data / "z.npy.json").unlink()
+    new_a = make_recording(data / "a.npy", 5)  # a changed since its part was made
+    again = run_cli("encode", data, out, "--window-ms", "10", "--jobs", "1", check=True)
+    assert _resumed(again) == 0  # other settings: no part fits
+    with h5py.File(out) as f:
+        rec = f["recording"][:]
+        np.testing.assert_array_equal(f["frames"][:][rec == 0],
+                                      encode_events(new_a, EncoderConfig(window_us=10_000))[0])
+    assert not parts_dir(out).exists()
+
+
 def test_chunk_size_does_not_change_the_output(tmp_path, davis346_aedat4):
     a = encode_file(davis346_aedat4, tmp_path / "a.h5", chunk_events=7_777)
     b = encode_file(davis346_aedat4, tmp_path / "b.h5", chunk_events=1_000_000)

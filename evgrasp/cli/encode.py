@@ -103,8 +103,10 @@ def cmd_encode(args: argparse.Namespace) -> int:
                               chunk_events=args.chunk)
     if not args.quiet:
         late = f", {summary.n_late} late events" if summary.n_late else ""
+        resumed = (f" ({summary.n_resumed} resumed from an interrupted run)"
+                   if summary.n_resumed else "")
         print(f"wrote {summary.output}: {summary.n_frames} frames ({summary.n_labelled} labelled) "
-              f"from {summary.n_events} events of {len(summary.sources)} recording(s){late} in "
+              f"from {summary.n_events} events of {len(summary.sources)} recording(s){resumed}{late} in "
               f"{summary.seconds:.2f} s ({summary.events_per_s / 1e6:.1f} M events/s)")
     return 0
 

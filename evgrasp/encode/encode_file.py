@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import os
 import shutil
-import tempfile
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ProcessPoolExecutor
@@ -42,6 +42,8 @@ class EncodeSummary:
     n_late: int = 0
     sources: list[str] = field(default_factory=list)
     seconds: float = 0.0
+    #: recordings taken from the parts of an earlier, interrupted run of the same command
+    n_resumed: int = 0
 
     @property
     def events_per_s(self) -> float:
@@ -139,33 +141,60 @@ def encode_recording(path: str | os.PathLike, cfg: EncoderConfig,
     return enc.n_events, enc.n_late
 
 
-def _worker(path: str, cfg: EncoderConfig, chunk_events: int, tmp_dir: str,
-            index: int) -> tuple[str, int, int]:
-    """Encode one recording into an uncompressed temporary HDF5 file (runs in a subprocess)."""
+def _worker(path: str, cfg: EncoderConfig, chunk_events: int, out: str) -> tuple[str, int, int]:
+    """Encode one recording into its part file (runs in a subprocess)."""
     try:
-        return _encode_to_part(path, cfg, chunk_events, os.path.join(tmp_dir, f"{index:06d}.h5"))
+        return _encode_to_part(path, cfg, chunk_events, out, threads=1)
     except EvgraspError as exc:
         raise EvgraspError(str(exc)) from None  # FormatError's arguments do not survive pickling
 
 
-def _encode_to_part(path: str, cfg: EncoderConfig, chunk_events: int,
-                    out: str) -> tuple[str, int, int]:
-    """Frames and window starts of one recording in a temporary file, lzf-compressed here so
-    that the parent copies the compressed chunks as they are."""
+def _encode_to_part(path: str, cfg: EncoderConfig, chunk_events: int, out: str,
+                    threads: int | None = None) -> tuple[str, int, int]:
+    """Frames and window starts of one recording in a part file, lzf-compressed here so that
+    the parent copies the compressed chunks as they are. The part appears only when complete
+    (with its event counts as attributes), so an interrupted run can be resumed from it."""
     gen = encode_recording(path, cfg, chunk_events)
-    with contextlib.ExitStack() as stack:  # the writer, made at the first frames, closes with it
-        writer = None
-        while True:
-            try:
-                frames, ts, te = next(gen)
-            except StopIteration as stop:
-                n_events, n_late = stop.value
-                break
-            if writer is None:
-                _, c, h, w = frames.shape
-                writer = stack.enter_context(FramesWriter(out, cfg.channels, (w, h), threads=1))
-            writer.append(frames, ts, te, copy=False)
+    tmp = f"{out}.{os.getpid()}.partial"
+    try:
+        with contextlib.ExitStack() as stack:  # the writer, made at the first frames, closes
+            writer = None                      # with it
+            while True:
+                try:
+                    frames, ts, te = next(gen)
+                except StopIteration as stop:
+                    n_events, n_late = stop.value
+                    break
+                if writer is None:
+                    _, c, h, w = frames.shape
+                    writer = stack.enter_context(FramesWriter(tmp, cfg.channels, (w, h),
+                                                              threads=threads))
+                writer.append(frames, ts, te, copy=False)
+        with h5py.File(tmp, "a") as f:  # (a recording without events: a part without frames)
+            f.attrs["n_events"], f.attrs["n_late"] = n_events, n_late
+        os.replace(tmp, out)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
     return out, n_events, n_late
+
+
+def parts_dir(output_path: str | os.PathLike) -> Path:
+    """Where :func:`encode_file` keeps the finished recordings of a directory INPUT until the
+    output is complete; a rerun of an interrupted command takes them from there."""
+    output_path = Path(output_path)
+    return output_path.with_name(f".{output_path.name}.parts")
+
+
+def _part_name(src: Path, cfg: EncoderConfig) -> str:
+    """A part's file name: a digest of the recording (path, size, modification time), the
+    encoder settings and the evgrasp version, so a part is reused only for the same work."""
+    from evgrasp import __version__
+
+    st = src.stat()
+    key = repr((os.fspath(src.resolve()), st.st_size, st.st_mtime_ns,
+                sorted(cfg.to_attrs().items()), __version__))
+    return hashlib.sha256(key.encode()).hexdigest()[:24] + ".h5"
 
 
 def encode_file(input_path: str | os.PathLike, output_path: str | os.PathLike,
@@ -196,10 +225,11 @@ def encode_file(input_path: str | os.PathLike, output_path: str | os.PathLike,
     summary = EncodeSummary(output_path)
     attrs = {**cfg.to_attrs(), "label_tolerance_us": int(label_tolerance_us)}
     bar = _progress_bar(progress)
+    work = parts_dir(output_path) if len(sources) > 1 else None
     with atomic_output(output_path, force=force) as tmp:
         with FramesWriter(tmp, cfg.channels, sources[0].sensor_size, classes=classes,
                           attrs=attrs) as writer:
-            for index, batches in _encoded(sources, cfg, jobs, chunk_events, output_path, bar):
+            for index, batches in _encoded(sources, cfg, jobs, chunk_events, work, bar, summary):
                 src = sources[index]
                 rec_index = writer.add_source(os.fspath(src.path))
                 summary.sources.append(os.fspath(src.path))
@@ -220,6 +250,8 @@ def encode_file(input_path: str | os.PathLike, output_path: str | os.PathLike,
                 summary.n_events += n_events
                 summary.n_late += n_late
     bar.close()
+    if work is not None:
+        shutil.rmtree(work, ignore_errors=True)
     summary.seconds = time.perf_counter() - started
     return summary
 
@@ -234,34 +266,48 @@ def _labels_for(grasp_labels: GraspLabels | None, t_end_us: np.ndarray, toleranc
 
 
 def _encoded(sources: list[_Source], cfg: EncoderConfig, jobs: int, chunk_events: int,
-             output_path: Path, bar) -> Iterator[tuple[int, Iterator]]:
-    """(source index, batches generator) in source order, encoded here or by worker processes."""
-    if jobs == 1 or len(sources) == 1:
+             work: Path | None, bar, summary: EncodeSummary) -> Iterator[tuple[int, Iterator]]:
+    """(source index, batches generator) in source order.
+
+    One recording is encoded straight into the output. Several go through part files in
+    ``work`` (one per recording, by worker processes when ``jobs`` > 1): parts finished by an
+    earlier run that was interrupted are taken as they are (``summary.n_resumed``), and the
+    parts stay when this run fails, so that running it again resumes.
+    """
+    if work is None:
         for i, src in enumerate(sources):
             yield i, encode_recording(src.path, cfg, chunk_events, on_events=bar.update)
         return
-    tmp_dir = tempfile.mkdtemp(prefix=f".{output_path.name}.", dir=output_path.parent)
+    work.mkdir(parents=True, exist_ok=True)
+    parts = [os.fspath(work / _part_name(s.path, cfg)) for s in sources]
+    done = [os.path.exists(p) for p in parts]
+    summary.n_resumed = sum(done)
     try:
-        with ProcessPoolExecutor(max_workers=jobs) as pool:
-            futures: list[Future] = [pool.submit(_worker, os.fspath(s.path), cfg, chunk_events,
-                                                 tmp_dir, i) for i, s in enumerate(sources)]
-            try:
-                for i, fut in enumerate(futures):
-                    part, n_events, n_late = fut.result()
-                    yield i, _read_back(part, cfg.window_us, n_events, n_late)
-                    bar.update(n_events)
-                    os.unlink(part)
-            finally:
-                for fut in futures:
-                    fut.cancel()
+        with contextlib.ExitStack() as stack:
+            if jobs > 1:
+                pool = stack.enter_context(ProcessPoolExecutor(max_workers=jobs))
+                futures: list[Future | None] = [
+                    None if d else pool.submit(_worker, os.fspath(s.path), cfg, chunk_events, p)
+                    for s, p, d in zip(sources, parts, done, strict=True)]
+                stack.callback(lambda: [f.cancel() for f in futures if f is not None])
+            for i, part in enumerate(parts):
+                if not done[i] and jobs > 1:
+                    futures[i].result()
+                elif not done[i]:
+                    _encode_to_part(os.fspath(sources[i].path), cfg, chunk_events, part)
+                with h5py.File(part, "r") as f:
+                    n_events, n_late = int(f.attrs["n_events"]), int(f.attrs["n_late"])
+                yield i, _read_back(part, cfg.window_us, n_events, n_late)
+                bar.update(n_events)
     finally:
-        shutil.rmtree(tmp_dir, ignore_errors=True)
+        with contextlib.suppress(OSError):
+            work.rmdir()  # only if no part was finished
 
 
 def _read_back(part: str, window_us: int, n_events: int, n_late: int) -> Iterator:
     """A worker's frames as ``(compressed chunks, t_start, t_end)`` batches."""
-    if os.path.exists(part):
-        with h5py.File(part, "r") as f:
+    with h5py.File(part, "r") as f:
+        if "frames" in f:
             frames, t_start = f["frames"], f["t_start_us"][:]
             for a in range(0, len(t_start), COPY_BLOCK):
                 ts = t_start[a:a + COPY_BLOCK]
