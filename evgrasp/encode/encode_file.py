@@ -170,8 +170,12 @@ def _encode_to_part(path: str, cfg: EncoderConfig, chunk_events: int, out: str,
                     writer = stack.enter_context(FramesWriter(tmp, cfg.channels, (w, h),
                                                               threads=threads))
                 writer.append(frames, ts, te, copy=False)
-        with h5py.File(tmp, "a") as f:  # (a recording without events: a part without frames)
-            f.attrs["n_events"], f.attrs["n_late"] = n_events, n_late
+            counts = {"n_events": n_events, "n_late": n_late}
+            if writer is None:  # a recording without events: a part without frames
+                with h5py.File(tmp, "w") as f:
+                    f.attrs.update(counts)
+            else:
+                writer.attrs.update(counts)
         os.replace(tmp, out)
     finally:
         if os.path.exists(tmp):
@@ -291,12 +295,14 @@ def _encoded(sources: list[_Source], cfg: EncoderConfig, jobs: int, chunk_events
                     for s, p, d in zip(sources, parts, done, strict=True)]
                 stack.callback(lambda: [f.cancel() for f in futures if f is not None])
             for i, part in enumerate(parts):
-                if not done[i] and jobs > 1:
-                    futures[i].result()
-                elif not done[i]:
-                    _encode_to_part(os.fspath(sources[i].path), cfg, chunk_events, part)
-                with h5py.File(part, "r") as f:
-                    n_events, n_late = int(f.attrs["n_events"]), int(f.attrs["n_late"])
+                if done[i]:
+                    with h5py.File(part, "r") as f:
+                        n_events, n_late = int(f.attrs["n_events"]), int(f.attrs["n_late"])
+                elif jobs > 1:
+                    _, n_events, n_late = futures[i].result()
+                else:
+                    _, n_events, n_late = _encode_to_part(os.fspath(sources[i].path), cfg,
+                                                          chunk_events, part)
                 yield i, _read_back(part, cfg.window_us, n_events, n_late)
                 bar.update(n_events)
     finally:
