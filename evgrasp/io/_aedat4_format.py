@@ -17,7 +17,6 @@ going through a flatbuffer builder one event at a time. Integers are little-endi
 from __future__ import annotations
 
 import struct
-from xml.sax.saxutils import escape
 
 import numpy as np
 
@@ -44,6 +43,12 @@ TABLE_ENTRY = np.dtype({"names": ["vtable", "stream_id", "size", "byte_offset", 
 _ENTRY_VTABLE = struct.pack("<7H", 14, 44, 12, 4, 20, 28, 36)
 
 
+def _xml_text(text: str) -> str:
+    """``text`` escaped for XML character data (``xml.sax.saxutils.escape`` would import
+    urllib and http.client, 15-20 ms of every command's start-up)."""
+    return text.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
+
+
 def info_xml(sensor_size: tuple[int, int], camera: str, module: str) -> str:
     """The IOHeader's infoNode: one event stream, id 0, as dv-processing describes it."""
     width, height = int(sensor_size[0]), int(sensor_size[1])
@@ -56,7 +61,7 @@ def info_xml(sensor_size: tuple[int, int], camera: str, module: str) -> str:
             ("source", "string", camera)]
 
     def attr(indent: str, key: str, kind: str, value: str) -> str:
-        return f'{indent}<attr key="{key}" type="{kind}">{escape(value)}</attr>\n'
+        return f'{indent}<attr key="{key}" type="{kind}">{_xml_text(value)}</attr>\n'
 
     return ('<dv version="2.0">\n'
             f'{i1}<node name="outInfo" path="/outInfo/">\n'
