@@ -26,7 +26,12 @@ def atomic_output(path: str | os.PathLike, force: bool = False) -> Iterator[Path
     path = Path(path)
     if path.exists() and not force:
         raise EvgraspError(f"{path}: already exists (use --force to overwrite)")
-    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        why = ("a file is in the way" if isinstance(exc, FileExistsError | NotADirectoryError)
+               else exc.strerror or str(exc))
+        raise EvgraspError(f"{path}: cannot create the folder {path.parent} ({why})") from None
     tmp = path.with_name(f".{path.name}.{os.getpid()}.partial")
     try:
         yield tmp

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import pytest
 from conftest import assert_clean_error, run_cli
 
 from evgrasp.io import read_events
@@ -57,6 +58,22 @@ def test_cli_bad_input_is_one_line_and_status_2(tmp_path):
     trunc.write_bytes(b"#!AER-DAT4.0\r\n\x10\x00")
     assert_clean_error(run_cli("info", trunc), "AEDAT 4.0")
     assert not (tmp_path / "o.txt").exists()
+
+
+@pytest.mark.parametrize("command", ["convert", "encode", "synth"])
+def test_an_output_that_cannot_be_created_is_one_line(davis346_aedat4, tmp_path, command):
+    """A file where OUTPUT's folder should be, or a folder where nothing can be created:
+    one line naming the path, exit 2, no traceback."""
+    (tmp_path / "plain").write_text("a file, not a folder")
+    blocked = tmp_path / "plain" / "sub"
+    args = {"convert": ["convert", davis346_aedat4, blocked / "o.aedat"],
+            "encode": ["encode", davis346_aedat4, blocked / "o.h5"],
+            "synth": ["synth", blocked / "synth", "--recordings", "1", "--seconds", "0.1"]}
+    why = "Not a directory" if command == "synth" else "a file is in the way"
+    assert_clean_error(run_cli(*args[command]), str(blocked), why)
+    if command != "synth":  # a folder that takes no new files: the OS error, as one line
+        args[command][-1] = "/proc/evgrasp_out" + args[command][-1].suffix
+        assert_clean_error(run_cli(*args[command]), "/proc/")
 
 
 def test_truncated_tail_is_a_warning_not_an_error(davis346_aedat4, tmp_path):

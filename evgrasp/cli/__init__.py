@@ -45,6 +45,12 @@ def fail(message: str, status: int = 2) -> int:
     return status
 
 
+def os_error_line(exc: OSError) -> str:
+    """``PATH: problem`` for an operating-system error (the message without the errno)."""
+    problem = exc.strerror or str(exc)
+    return f"{exc.filename}: {problem}" if exc.filename is not None else problem
+
+
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     """The argparse tree; with ``only`` just that subcommand's module is imported."""
     parser = OneLineParser(prog="evgrasp", description="Event-camera grasping toolkit.")
@@ -97,6 +103,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except EvgraspError as exc:
         return fail(str(exc))
+    except OSError as exc:  # a path that cannot be created, read or written, a full disk...
+        return fail(os_error_line(exc))
     except KeyboardInterrupt:
         print("evgrasp: interrupted", file=sys.stderr)
         return 130
