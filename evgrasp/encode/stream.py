@@ -13,10 +13,10 @@ from evgrasp.events import Events
 
 Frames = tuple[np.ndarray, np.ndarray, np.ndarray]
 
-#: frames one kernel call writes at most: bounds memory however long an empty gap is, and a
-#: small batch (2 MB of 3-channel DAVIS346 frames) stays in cache while it is written
-#: (8 against 64: 6-11 % faster kernel, best of 8 interleaved rounds)
-MAX_FRAMES_PER_CALL = 8
+#: frames one kernel call writes at most (bounds memory however long an empty gap is). 8 made
+#: the kernel alone 6-11 % faster (the batch stays in cache) but `evgrasp encode` 10 % slower
+#: (every batch costs the frames writer HDF5 calls), so it stays 64
+MAX_FRAMES_PER_CALL = 64
 
 
 class StreamEncoder:
