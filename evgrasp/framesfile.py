@@ -31,6 +31,8 @@ from evgrasp.utils import usable_cores
 COMPRESSION = "lzf"  # built into h5py: any HDF5 reader with h5py opens the file without plugins
 #: frames compressed ahead of the HDF5 writes, per compressing thread (bounds memory)
 FRAMES_IN_FLIGHT = 16
+#: per-frame rows (windows, recording, labels) buffered before they are written
+ROWS_PER_WRITE = 4096
 
 
 class _LZFChunkWriter:
@@ -138,6 +140,9 @@ class FramesWriter:
         self._grasps = g.create_dataset("grasps", (0, 4, 2), np.float32, maxshape=(None, 4, 2),
                                         chunks=(4096, 4, 2))
         self._offsets: list[int] = [0]
+        self._rows: list[tuple[np.ndarray, ...]] = []  # per-frame rows not written yet
+        self._n_rows = 0
+        self._row_sets = (self._t0, self._t1, self._rec, self._cls, self._bbox)
 
     def __len__(self) -> int:
         return self._frames.shape[0]
@@ -213,16 +218,25 @@ class FramesWriter:
             else:
                 g = g[:0]
             self._offsets.append(self._offsets[-1] + len(g))
-        k = self._t0.shape[0]
-        for ds, val in ((self._t0, t_start_us), (self._t1, t_end_us),
-                        (self._rec, np.full(n, recording, np.int32)), (self._cls, ids), (self._bbox, bbox)):
-            ds.resize(k + n, axis=0)
-            ds[k:] = val
-        if flat:
-            flat_arr = np.concatenate(flat)
-            m = self._grasps.shape[0]
-            self._grasps.resize(m + len(flat_arr), axis=0)
-            self._grasps[m:] = flat_arr
+        grasps_arr = np.concatenate(flat) if flat else np.zeros((0, 4, 2), np.float32)
+        self._rows.append((np.asarray(t_start_us, np.int64), np.asarray(t_end_us, np.int64),
+                           np.full(n, recording, np.int32), ids, bbox, grasps_arr))
+        self._n_rows += n
+        if self._n_rows >= ROWS_PER_WRITE:
+            self._write_rows()
+
+    def _write_rows(self) -> None:
+        """Write the buffered rows: a few HDF5 calls per ``ROWS_PER_WRITE`` frames rather than
+        per batch (they cost more than compressing a small batch)."""
+        if not self._rows:
+            return
+        columns = [np.concatenate(col) for col in zip(*self._rows, strict=True)]
+        for ds, val in zip((*self._row_sets, self._grasps), columns, strict=True):
+            if len(val):
+                k = ds.shape[0]
+                ds.resize(k + len(val), axis=0)
+                ds[k:] = val
+        self._rows, self._n_rows = [], 0
 
     def close(self) -> None:
         if not self._f.id.valid:
@@ -232,6 +246,7 @@ class FramesWriter:
                 self._chunks.flush()
             finally:
                 self._chunks.close()
+        self._write_rows()
         self._f["labels"].create_dataset("grasp_offsets", data=np.asarray(self._offsets, np.int64))
         a = self._f.attrs
         a["channels"] = self.channels
