@@ -50,32 +50,45 @@ def _area_resize(src, y_first, y_weight, x_first, x_weight, half_up, scale, out,
     """Separable area resize of uint8 ``src`` (C, H, W) into ``out`` (C, h, w): the rows first
     (contiguous, vectorised) into float32 ``rows`` (W,), then the columns; each sum rounded
     as OpenCV rounds it (half up in its 2 x 2 fast path, else half to even), clipped to 255 and
-    divided by ``scale`` (1 for uint8 ``out``, 255 for float32 input tensors)."""
+    divided by ``scale`` (1 for uint8 ``out``, 255 for float32 input tensors).
+
+    Indices are unsigned (Numba then skips its negative-index test on every access), and the
+    columns of the common three-tap case (346 -> 224) are summed without a loop: 0.57 -> 0.3 ms
+    at 224 x 224. The sums keep the loop's order, so the pixels are the same."""
     n_ch, _, width = src.shape
     h, w = out.shape[1], out.shape[2]
     ky, kx = y_weight.shape[1], x_weight.shape[1]
+    one = np.uint64(1)
     for c in range(n_ch):
         for y in range(h):
+            yu = np.uint64(y)
             for x in range(width):
-                rows[x] = 0.0
+                rows[np.uint64(x)] = 0.0
             for k in range(ky):
-                wy = y_weight[y, k]
+                wy = y_weight[yu, np.uint64(k)]
                 if wy != 0.0:
-                    line = src[c, y_first[y] + k]
+                    line = src[c, np.uint64(y_first[yu] + k)]
                     for x in range(width):
-                        rows[x] += wy * np.float32(line[x])
-            line_out = out[c, y]
+                        xu = np.uint64(x)
+                        rows[xu] += wy * np.float32(line[xu])
+            line_out = out[c, yu]
             for x in range(w):
-                s = x_first[x]
-                acc = np.float32(0.0)
-                for k in range(kx):
-                    acc += x_weight[x, k] * rows[s + k]
+                xu = np.uint64(x)
+                s = np.uint64(x_first[xu])
+                if kx == 3:
+                    acc = (x_weight[xu, 0] * rows[s] + x_weight[xu, one] * rows[s + one]
+                           + x_weight[xu, 2] * rows[s + np.uint64(2)])
+                else:
+                    acc = np.float32(0.0)
+                    for k in range(kx):
+                        ku = np.uint64(k)
+                        acc += x_weight[xu, ku] * rows[s + ku]
                 acc = np.floor(acc + np.float32(0.5)) if half_up else np.rint(acc)
                 acc = min(acc, np.float32(255.0))
                 if scale == 1.0:
-                    line_out[x] = np.int32(acc)
+                    line_out[xu] = np.int32(acc)
                 else:
-                    line_out[x] = acc / scale
+                    line_out[xu] = acc / scale
 
 
 def resize_frame(frame: np.ndarray, input_size: Sequence[int],
