@@ -43,8 +43,8 @@ S_T0, S_NEXT, S_WATERMARK, S_LATE = range(4)
 #: SAE lookup tables are used up to this window length (us); longer windows compute directly
 SAE_LUT_MAX = 1 << 20
 #: ``count`` word: events in the low 16 bits, LIF spikes in the high 16 bits
-SPIKE = 1 << 16
-COUNT_MASK = SPIKE - 1
+SPIKE_SHIFT = 16
+COUNT_MASK = (1 << SPIKE_SHIFT) - 1
 
 
 @nb.njit(inline="always")
@@ -52,7 +52,7 @@ def _count_add(c, spike):
     """``c`` (a count word as int64) with one more event and ``spike`` (0/1) more spikes,
     each half saturating at ``COUNT_MASK``."""
     return (c + np.int64((c & COUNT_MASK) != COUNT_MASK)
-            + ((spike & np.int64((c >> 16) != COUNT_MASK)) << 16))
+            + ((spike & np.int64((c >> SPIKE_SHIFT) != COUNT_MASK)) << SPIKE_SHIFT))
 
 
 def tanh_lut() -> np.ndarray:
@@ -101,7 +101,7 @@ def _close_window(slot, w_start, window, n_touched, touched, t_last, count, out_
             n = word & COUNT_MASK
             out_frame[ch_freq, p] = lut_tanh[n if n < 255 else 255]
         if ch_lif >= 0:
-            n = word >> 16
+            n = word >> SPIKE_SHIFT
             out_frame[ch_lif, p] = lut_tanh[n if n < 255 else 255]
         if ch_sae >= 0:
             d = t_last[p] - w_start  # in [0, window): the pixel's latest event is in the window
