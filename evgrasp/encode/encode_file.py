@@ -141,46 +141,39 @@ def encode_recording(path: str | os.PathLike, cfg: EncoderConfig,
     return enc.n_events, enc.n_late
 
 
-def _worker(path: str, cfg: EncoderConfig, chunk_events: int, out: str) -> tuple[str, int, int]:
+def _worker(path: str, cfg: EncoderConfig, chunk_events: int, out: str) -> None:
     """Encode one recording into its part file (runs in a subprocess)."""
     try:
-        return _encode_to_part(path, cfg, chunk_events, out, threads=1)
+        _encode_to_part(path, cfg, chunk_events, out, threads=1)
     except EvgraspError as exc:
         raise EvgraspError(str(exc)) from None  # FormatError's arguments do not survive pickling
 
 
 def _encode_to_part(path: str, cfg: EncoderConfig, chunk_events: int, out: str,
-                    threads: int | None = None) -> tuple[str, int, int]:
+                    threads: int | None = None) -> None:
     """Frames and window starts of one recording in a part file, lzf-compressed here so that
     the parent copies the compressed chunks as they are. The part appears only when complete
     (with its event counts as attributes), so an interrupted run can be resumed from it."""
     gen = encode_recording(path, cfg, chunk_events)
-    tmp = f"{out}.{os.getpid()}.partial"
-    try:
-        with contextlib.ExitStack() as stack:  # the writer, made at the first frames, closes
-            writer = None                      # with it
-            while True:
-                try:
-                    frames, ts, te = next(gen)
-                except StopIteration as stop:
-                    n_events, n_late = stop.value
-                    break
-                if writer is None:
-                    _, c, h, w = frames.shape
-                    writer = stack.enter_context(FramesWriter(tmp, cfg.channels, (w, h),
-                                                              threads=threads))
-                writer.append(frames, ts, te, copy=False)
-            counts = {"n_events": n_events, "n_late": n_late}
-            if writer is None:  # a recording without events: a part without frames
-                with h5py.File(tmp, "w") as f:
-                    f.attrs.update(counts)
-            else:
-                writer.attrs.update(counts)
-        os.replace(tmp, out)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return out, n_events, n_late
+    with atomic_output(out, force=True) as tmp, contextlib.ExitStack() as stack:
+        writer = None  # made at the first frames, closed with the stack
+        while True:
+            try:
+                frames, ts, te = next(gen)
+            except StopIteration as stop:
+                n_events, n_late = stop.value
+                break
+            if writer is None:
+                _, c, h, w = frames.shape
+                writer = stack.enter_context(FramesWriter(tmp, cfg.channels, (w, h),
+                                                          threads=threads))
+            writer.append(frames, ts, te, copy=False)
+        counts = {"n_events": n_events, "n_late": n_late}
+        if writer is None:  # a recording without events: a part without frames
+            with h5py.File(tmp, "w") as f:
+                f.attrs.update(counts)
+        else:
+            writer.attrs.update(counts)
 
 
 def parts_dir(output_path: str | os.PathLike) -> Path:
@@ -295,29 +288,27 @@ def _encoded(sources: list[_Source], cfg: EncoderConfig, jobs: int, chunk_events
                     for s, p, d in zip(sources, parts, done, strict=True)]
                 stack.callback(lambda: [f.cancel() for f in futures if f is not None])
             for i, part in enumerate(parts):
-                if done[i]:
-                    with h5py.File(part, "r") as f:
-                        n_events, n_late = int(f.attrs["n_events"]), int(f.attrs["n_late"])
-                elif jobs > 1:
-                    _, n_events, n_late = futures[i].result()
-                else:
-                    _, n_events, n_late = _encode_to_part(os.fspath(sources[i].path), cfg,
-                                                          chunk_events, part)
-                yield i, _read_back(part, cfg.window_us, n_events, n_late)
-                bar.update(n_events)
+                if not done[i] and jobs > 1:
+                    futures[i].result()
+                elif not done[i]:
+                    _encode_to_part(os.fspath(sources[i].path), cfg, chunk_events, part)
+                yield i, _read_back(part, cfg.window_us, bar)
     finally:
         with contextlib.suppress(OSError):
             work.rmdir()  # only if no part was finished
 
 
-def _read_back(part: str, window_us: int, n_events: int, n_late: int) -> Iterator:
-    """A worker's frames as ``(compressed chunks, t_start, t_end)`` batches."""
+def _read_back(part: str, window_us: int, bar) -> Iterator:
+    """A part's frames as ``(compressed chunks, t_start, t_end)`` batches; returns its
+    ``(n_events, n_late)``."""
     with h5py.File(part, "r") as f:
+        n_events, n_late = int(f.attrs["n_events"]), int(f.attrs["n_late"])
         if "frames" in f:
             frames, t_start = f["frames"], f["t_start_us"][:]
             for a in range(0, len(t_start), COPY_BLOCK):
                 ts = t_start[a:a + COPY_BLOCK]
                 yield read_compressed(frames, a, a + len(ts)), ts, ts + window_us
+    bar.update(n_events)
     return n_events, n_late
 
 
