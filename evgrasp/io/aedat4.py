@@ -154,21 +154,20 @@ class Aedat4Recording(Recording):
                               stacklevel=3)
             return
         g: _Group = future.result()
-        if g.filled and self._last_t is not None:  # the step into the group's first event
-            back = self._last_t - int(g.columns[0][0])
+        t, n = g.columns[0], len(g.columns[0])
+        if n and self._last_t is not None:  # the step into the group's first event
+            back = self._last_t - int(t[0])
             if back > MAX_BACKWARDS_US:
                 raise _too_far_back(self.path, back, 0, g.first_offset)
             if back > 0:
                 g.n_back += 1
                 g.worst = max(g.worst, back)
-        if g.n_back:
-            self.stats["backwards_steps"] += g.n_back
-            self.stats["max_backwards_us"] = max(self.stats["max_backwards_us"], g.worst)
-        if g.filled:
-            self._last_t = int(g.columns[0][g.filled - 1])
-        for at in range(0, g.filled, max_events):
-            stop = min(at + max_events, g.filled)
-            yield Events(*(c[at:stop] for c in g.columns), self.sensor_size, self.camera)
+        self._count_backwards(g.n_back, g.worst)
+        if n:
+            self._last_t = int(t[-1])
+        for at in range(0, n, max_events):
+            yield Events(*(c[at:at + max_events] for c in g.columns), self.sensor_size,
+                         self.camera)
         if g.error is not None:
             raise g.error
 
@@ -222,10 +221,10 @@ class _Group:
     """The decoded events of consecutive packets, with their checks' counters and the first
     error among them (raised after the events before it are handed out)."""
 
-    def __init__(self, columns: list[np.ndarray], first_offset: int):
+    def __init__(self, columns: list[np.ndarray], first_offset: int, n_back: int, worst: int,
+                 error: FormatError | None):
         self.columns, self.first_offset = columns, first_offset
-        self.filled, self.n_back, self.worst = 0, 0, 0
-        self.error: FormatError | None = None
+        self.n_back, self.worst, self.error = n_back, worst, error
 
 
 class _Unpacker:
@@ -259,11 +258,12 @@ class _Unpacker:
             except FormatError as exc:
                 error = exc
                 break
-        g = _Group(event_columns(sum(n for _, _, n, _ in parts)), packets[0][0])
+        columns = event_columns(sum(n for _, _, n, _ in parts))
+        filled, steps_back, largest = 0, 0, 0
         last, has_last = 0, False
         for data, start, n, offset in parts:
             bad, n_back, worst, worst_i, last_n = decode_events_aedat4(
-                event_words(data, start, n), width, height, last, has_last, *g.columns, g.filled)
+                event_words(data, start, n), width, height, last, has_last, *columns, filled)
             if bad >= 0:
                 event = np.frombuffer(data, fmt.EVENT_STRUCT, 1, start + 16 * bad)[0]
                 error = FormatError(rec.path, f"event at ({event['x']}, {event['y']}) is outside "
@@ -273,14 +273,12 @@ class _Unpacker:
             if worst > MAX_BACKWARDS_US:
                 error = _too_far_back(rec.path, int(worst), int(worst_i), offset)
                 break
-            g.n_back += int(n_back)
-            g.worst = max(g.worst, int(worst))
+            steps_back += int(n_back)
+            largest = max(largest, int(worst))
             if n:
                 last, has_last = int(last_n), True
-            g.filled += n
-        g.columns = [c[:g.filled] for c in g.columns]
-        g.error = error
-        return g
+            filled += n
+        return _Group([c[:filled] for c in columns], packets[0][0], steps_back, largest, error)
 
 
 def _too_far_back(path, back: int, index: int, offset: int) -> FormatError:

@@ -122,10 +122,14 @@ class Recording:
                                          f"{MAX_BACKWARDS_US} us allowed)", where)
         if len(t):
             self._last_t = int(last)
-        if n_back:
-            self.stats["backwards_steps"] += int(n_back)
-            self.stats["max_backwards_us"] = max(self.stats["max_backwards_us"], int(worst))
+        self._count_backwards(int(n_back), int(worst))
         return Events(t, x, y, p, self.sensor_size, self.camera)
+
+    def _count_backwards(self, n_back: int, worst: int) -> None:
+        """Add ``n_back`` steps back in time, the largest of them ``worst`` us, to the stats."""
+        if n_back:
+            self.stats["backwards_steps"] += n_back
+            self.stats["max_backwards_us"] = max(self.stats["max_backwards_us"], worst)
 
     def _warn_dropped(self, offset: int, n_bytes: int, what: str) -> None:
         self.stats["dropped_bytes"] += n_bytes
