@@ -107,6 +107,15 @@ def copy_check_fields(ts, xs, ys, ps, width, height, last_t, has_last, out_t, ou
 NPY_RECORD_BYTES = 13
 
 
+@nb.njit(inline="always")
+def _le_int64(buf, at):
+    """The little-endian int64 at byte ``at`` of ``buf`` (LLVM makes it one load)."""
+    v = np.int64(0)
+    for k in range(8):
+        v |= np.int64(buf[at + k]) << (8 * k)
+    return v
+
+
 @nb.njit(cache=True, nogil=True)
 def decode_npy_records(buf, n, p_bool, width, height, last_t, has_last, out_t, out_x, out_y,
                        out_p):
@@ -120,16 +129,10 @@ def decode_npy_records(buf, n, p_bool, width, height, last_t, has_last, out_t, o
     outside = False
     n_back = 0
     worst = np.int64(0)
-    prev = last_t
-    if not has_last and n:
-        prev = np.int64(0)
-        for k in range(8):
-            prev |= np.int64(buf[k]) << (8 * k)
+    prev = last_t if has_last or not n else _le_int64(buf, 0)
     for i in range(n):
         at = i * NPY_RECORD_BYTES
-        ti = np.int64(0)
-        for k in range(8):
-            ti |= np.int64(buf[at + k]) << (8 * k)
+        ti = _le_int64(buf, at)
         xi = np.int16(np.uint16(buf[at + 8]) | (np.uint16(buf[at + 9]) << 8))
         yi = np.int16(np.uint16(buf[at + 10]) | (np.uint16(buf[at + 11]) << 8))
         outside |= _outside(xi, yi, width, height)
