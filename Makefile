@@ -12,7 +12,7 @@ $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install -q "$(TORCH_SPEC)"
-	$(PY) -m pip install -q -e ".[test,deploy,bench]"
+	$(PY) -m pip install -q -e ".[test,deploy,bench,openvino]"
 	touch $(STAMP)
 
 setup: $(STAMP)

@@ -1,6 +1,7 @@
 """Inference speed of CSA-AIncepNet on the CPU: per-window latency (encode + inference, batch 1)
-for PyTorch eager fp32, PyTorch bf16 + channels-last and ONNX Runtime, throughput at batch 16 and
-64, and the compute limit from the model's FLOPs and the CPU's measured matmul peak.
+for PyTorch eager fp32, PyTorch bf16 + channels-last, ONNX Runtime and (when installed) OpenVINO
+fp32 / bf16, throughput at batch 16 and 64, and the compute limit from the model's FLOPs and the
+CPU's measured matmul peak.
 
     .venv/bin/python tools/bench_infer.py [--threads 2] [--sizes 224,96] [--repeats 60]
 
@@ -28,6 +29,7 @@ from evgrasp.encode import EncoderConfig, StreamEncoder  # noqa: E402
 from evgrasp.inference import ModelSpec, Predictor, TorchBackend, preprocess  # noqa: E402
 from evgrasp.inference.onnx_export import export_onnx  # noqa: E402
 from evgrasp.inference.onnx_runtime import OnnxBackend  # noqa: E402
+from evgrasp.inference.openvino_runtime import OpenVinoBackend  # noqa: E402
 from evgrasp.io import read_events  # noqa: E402
 from evgrasp.models import build_model  # noqa: E402
 
@@ -165,6 +167,16 @@ def throughput(backend, input_size, batch: int, seconds: float = 3.0) -> float:
     return n / (time.perf_counter() - start)
 
 
+def openvino_installed() -> bool:
+    try:
+        import openvino  # noqa: F401
+    except ImportError:
+        print("(OpenVINO not installed: pip install 'evgrasp[openvino]' for its rows)",
+              file=sys.stderr)
+        return False
+    return True
+
+
 def demo_input_size() -> tuple[int, int] | None:
     path = ROOT / "configs" / "demo.yaml"
     if not path.is_file():
@@ -206,6 +218,7 @@ def main() -> int:
           "batch 64 (frames/s) | GFLOP/frame | compute limit (ms) | median / limit | "
           "roofline limit (ms) | median / roofline | peak next to it (GFLOP/s) |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    summaries: list[str] = []
     with tempfile.TemporaryDirectory() as tmp:
         for size in sizes:
             torch.manual_seed(0)
@@ -226,14 +239,23 @@ def main() -> int:
                       torch.float32),
                      ("ONNX Runtime fp32, int8 dense (`--int8-dense`)",
                       OnnxBackend(int8_path, threads=args.threads), torch.float32)]
+            if openvino_installed():
+                paths += [("OpenVINO fp32 (`--runtime openvino`)",
+                           OpenVinoBackend(onnx_path, args.threads, "fp32"), torch.float32),
+                          ("OpenVINO bf16 (`--runtime openvino --precision bf16`)",
+                           OpenVinoBackend(onnx_path, args.threads, "bf16"), torch.bfloat16)]
             dense_bytes = {"ONNX Runtime fp32, int8 dense (`--int8-dense`)": 1,
-                           "PyTorch bf16 + channels-last": 2}
+                           "PyTorch bf16 + channels-last": 2,
+                           "OpenVINO bf16 (`--runtime openvino --precision bf16`)": 2}
+            fp32_peaks, results = [], []
             for name, backend, dtype in paths:
                 # the limit is measured next to the path it judges: this VM's speed drifts by
                 # up to 2x within minutes, which a peak taken once per run would not follow
                 peak = matmul_peak(dtype, seconds=1.0)
                 lat = latency(Predictor(spec, backend), pieces, sensor, args.repeats)
                 peak = max(peak, matmul_peak(dtype, seconds=1.0))
+                if dtype == torch.float32:
+                    fp32_peaks.append(peak)
                 tp = [throughput(backend, size, b) for b in (16, 64)]
                 limit = flops / (peak * 1e9) * 1e3
                 roof = roofline_ms(net, size, peak, bandwidth, dense_bytes.get(name, 4))
@@ -242,11 +264,18 @@ def main() -> int:
                       f"{np.percentile(lat, 99):.1f} | {tp[0]:.0f} | {tp[1]:.0f} | "
                       f"{flops / 1e9:.2f} | {limit:.1f} | {med / limit:.1f}x | {roof:.1f} | "
                       f"{med / roof:.1f}x | {peak:.0f} |", flush=True)
+                results.append((med, name, med / limit))
+            med, name, ratio = min(results)
+            fp32_limit = flops / (max(fp32_peaks) * 1e9) * 1e3
+            summaries.append(f"{size[0]}x{size[1]}: fastest {name}, {med:.1f} ms median = "
+                             f"{ratio:.1f}x the FLOP limit at its own precision's peak, "
+                             f"{med / fp32_limit:.1f}x the fp32 FLOP limit ({fp32_limit:.1f} ms)")
     enc_ms = encode_only(pieces, sensor, args.repeats)
     print(f"\nEncode alone (StreamEncoder.push of one window's events): median "
           f"{np.median(enc_ms):.2f} ms, p99 {np.percentile(enc_ms, 99):.2f} ms; preprocessing "
           "(resize + scale to the input, median): "
           + ", ".join(f"{h}x{w} {preprocess_ms(sensor, h):.2f} ms" for h, w in sizes))
+    print("\n" + "\n".join(summaries))
     return 0
 
 

@@ -84,8 +84,11 @@ def _positive(text: str) -> int:
 def _model_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resize-sensor", action="store_true",
                         help="accept a sensor other than the model's training sensor (resized)")
+    parser.add_argument("--runtime", choices=("torch", "onnxruntime", "openvino"),
+                        help="what runs MODEL (default: torch for .ckpt, onnxruntime for .onnx; "
+                             "openvino runs .onnx, needs evgrasp[openvino])")
     parser.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
-                        help="PyTorch precision for .ckpt models (default fp32)")
+                        help="fp32 or bf16 for torch and openvino (default fp32)")
     parser.add_argument("--threads", type=_positive, metavar="N",
                         help="inference threads (default: all usable cores)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar, summary or warnings")
@@ -112,7 +115,7 @@ def _load(args: argparse.Namespace):
     from evgrasp.inference import Predictor
 
     return Predictor.from_checkpoint(args.model, precision=args.precision, threads=args.threads,
-                                     resize_sensor=args.resize_sensor)
+                                     resize_sensor=args.resize_sensor, runtime=args.runtime)
 
 
 def _fmt(value: object) -> object:

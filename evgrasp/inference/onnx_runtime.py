@@ -34,6 +34,19 @@ def read_onnx_spec(path: str | os.PathLike) -> ModelSpec:
     return OnnxBackend(path).spec
 
 
+def check_graph_io(path: Path, spec: ModelSpec, n_inputs: int, n_outputs: int,
+                   input_shape: list) -> None:
+    """An exported grasp model has one input (batch, C, H, W) matching its metadata and two
+    outputs (logits, box); anything else is not a model ``predict`` can run."""
+    if n_inputs != 1 or n_outputs != 2:
+        raise EvgraspError(f"{path}: expected 1 input and 2 outputs (logits, box), found "
+                           f"{n_inputs} and {n_outputs}")
+    want = [spec.in_channels, *spec.input_size]
+    if len(input_shape) != 4 or list(input_shape[1:]) != want:
+        raise EvgraspError(f"{path}: input shape {list(input_shape)} does not match the "
+                           f"metadata (batch, {', '.join(map(str, want))})")
+
+
 class OnnxBackend:
     """An ONNX Runtime session over an exported grasp model; ``backend(x) -> (logits, box)``.
 
@@ -64,14 +77,8 @@ class OnnxBackend:
         meta = self.session.get_modelmeta().custom_metadata_map
         self.spec = spec or ModelSpec.from_metadata(str(path), meta)
         inputs, outputs = self.session.get_inputs(), self.session.get_outputs()
-        if len(inputs) != 1 or len(outputs) != 2:
-            raise EvgraspError(f"{path}: expected 1 input and 2 outputs (logits, box), found "
-                               f"{len(inputs)} and {len(outputs)}")
-        shape = inputs[0].shape
-        want = [self.spec.in_channels, *self.spec.input_size]
-        if len(shape) != 4 or [s for s in shape[1:]] != want:
-            raise EvgraspError(f"{path}: input shape {shape} does not match the metadata "
-                               f"(batch, {', '.join(map(str, want))})")
+        check_graph_io(path, self.spec, len(inputs), len(outputs),
+                       inputs[0].shape if inputs else [])
         self.input_name = inputs[0].name
         self.output_names = [o.name for o in outputs]
         self.threads = opts.intra_op_num_threads

@@ -31,6 +31,8 @@ if TYPE_CHECKING:
     from torch import nn
 
 BOX_COLUMNS = ("x_min", "y_min", "x_max", "y_max")
+#: what runs a model: PyTorch for checkpoints, ONNX Runtime or OpenVINO for exported models
+RUNTIMES = ("torch", "onnxruntime", "openvino")
 
 
 class TorchBackend:
@@ -150,13 +152,36 @@ class Predictor:
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike, precision: str = "fp32",
                         channels_last: bool = False, threads: int | None = None,
-                        resize_sensor: bool = False) -> Predictor:
-        """Load a Lightning ``.ckpt`` (safely, see :mod:`.checkpoint`) or an exported ``.onnx``."""
+                        resize_sensor: bool = False, runtime: str | None = None) -> Predictor:
+        """Load a Lightning ``.ckpt`` (safely, see :mod:`.checkpoint`) or an exported ``.onnx``.
+
+        ``runtime``: ``"torch"`` (the default for a ``.ckpt``), ``"onnxruntime"`` (the default for
+        a ``.onnx``) or ``"openvino"`` (a ``.onnx``; fp32 or bf16). ``precision`` is fp32 or bf16
+        for PyTorch and OpenVINO; ONNX Runtime runs fp32 only.
+        """
         path = Path(path)
-        if path.suffix.lower() == ".onnx":
+        is_onnx = path.suffix.lower() == ".onnx"
+        runtime = runtime or ("onnxruntime" if is_onnx else "torch")
+        if runtime not in RUNTIMES:
+            raise EvgraspError(f"runtime must be one of {', '.join(RUNTIMES)}, not {runtime!r}")
+        if is_onnx and runtime == "torch":
+            raise EvgraspError(f"{path}: an ONNX model runs with onnxruntime or openvino, "
+                               "not torch")
+        if not is_onnx and runtime != "torch":
+            raise EvgraspError(f"{path}: {runtime} runs exported models; export the checkpoint "
+                               f"first (evgrasp export {path} model.onnx)")
+        if runtime == "onnxruntime":
+            if precision != "fp32":
+                raise EvgraspError(f"{path}: ONNX Runtime runs fp32 only (for bf16 use "
+                                   "--runtime openvino)")
             from evgrasp.inference.onnx_runtime import OnnxBackend
 
             backend = OnnxBackend(path, threads=threads)
+            return cls(backend.spec, backend, str(path), resize_sensor)
+        if runtime == "openvino":
+            from evgrasp.inference.openvino_runtime import OpenVinoBackend
+
+            backend = OpenVinoBackend(path, threads=threads, precision=precision)
             return cls(backend.spec, backend, str(path), resize_sensor)
         import torch
 

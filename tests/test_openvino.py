@@ -1,0 +1,117 @@
+"""``--runtime openvino``: the exported ONNX file run by OpenVINO, fp32 and bf16."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+
+import h5py
+import numpy as np
+import onnx
+import pytest
+import torch
+from conftest import assert_clean_error, run_cli
+from test_infer_support import infer_inputs
+
+from evgrasp.errors import EvgraspError
+from evgrasp.inference import Predictor
+from evgrasp.inference.onnx_export import TOLERANCE
+
+ov = pytest.importorskip("openvino")
+
+
+@pytest.fixture(scope="session")
+def infer_data(tmp_path_factory):
+    return infer_inputs(tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def exported(infer_data):
+    out = infer_data["root"] / "model.onnx"
+    if not out.exists():
+        run_cli("export", infer_data["ckpt"], out, "--quiet", check=True)
+    return out
+
+
+@pytest.fixture(scope="module")
+def frames(infer_data):
+    with h5py.File(infer_data["frames"]) as f:
+        return f["frames"][:]
+
+
+def _has_bf16_units() -> bool:
+    return "BF16" in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+
+
+def test_openvino_fp32_agrees_with_pytorch_like_onnx_runtime(exported, infer_data, frames):
+    ref = Predictor.from_checkpoint(infer_data["ckpt"]).predict_frames(frames)
+    p = Predictor.from_checkpoint(exported, runtime="openvino", threads=2)
+    assert p.backend.name == "openvino-fp32" and p.backend.threads == 2
+    assert p.spec == Predictor.from_checkpoint(infer_data["ckpt"]).spec  # metadata read by OV
+    for batch_size in (1, 5, 64):  # the dynamic batch axis
+        got = p.predict_frames(frames, batch_size=batch_size)
+        np.testing.assert_array_equal(got.class_id, ref.class_id)
+        np.testing.assert_allclose(got.prob, ref.prob, atol=TOLERANCE)
+        np.testing.assert_allclose(got.box / 346, ref.box / 346, atol=TOLERANCE)
+
+
+def test_openvino_bf16_stays_within_bf16_rounding(exported, infer_data, frames):
+    """Same tolerance as PyTorch's bf16 path (README): probabilities 0.05, boxes 3 % of 346."""
+    a = Predictor.from_checkpoint(infer_data["ckpt"]).predict_frames(frames)
+    b = Predictor.from_checkpoint(exported, runtime="openvino",
+                                  precision="bf16").predict_frames(frames)
+    clear = a.prob > 0.9
+    np.testing.assert_array_equal(a.class_id[clear], b.class_id[clear])
+    np.testing.assert_allclose(b.prob, a.prob, atol=0.05)
+    np.testing.assert_allclose(b.box, a.box, atol=0.03 * 346)
+    if _has_bf16_units():  # elsewhere OpenVINO falls back to fp32 (with our warning)
+        assert np.abs(b.box - a.box).max() > TOLERANCE * 346  # it did run in bf16
+
+
+def test_cli_predict_and_stream_with_openvino(exported, infer_data, frames):
+    proc = run_cli("predict", exported, infer_data["frames"], "--runtime", "openvino",
+                   "--precision", "bf16", "--quiet", check=True)
+    rows = list(csv.DictReader(io.StringIO(proc.stdout)))
+    ref = Predictor.from_checkpoint(infer_data["ckpt"]).predict_frames(frames)
+    assert len(rows) == len(frames) == 26
+    assert np.mean([r["class"] == ref.class_name(i) for i, r in enumerate(rows)]) >= 0.9
+    proc = run_cli("stream", infer_data["recording"], exported, "--runtime", "openvino",
+                   "--as-fast-as-possible", "--json", "--max-windows", "6", check=True)
+    lines = [json.loads(line) for line in proc.stdout.splitlines()]
+    assert len(lines) == 7 and lines[-1]["summary"]["dropped"] == 0
+    assert all(r["class"] in ("cup", "pen") for r in lines[:-1])
+
+
+def test_runtime_and_model_kind_must_fit(exported, infer_data):
+    assert_clean_error(run_cli("predict", infer_data["ckpt"], infer_data["frames"],
+                               "--runtime", "openvino"), "export the checkpoint first")
+    assert_clean_error(run_cli("predict", exported, infer_data["frames"], "--precision", "bf16"),
+                       "ONNX Runtime runs fp32 only", "--runtime openvino")
+    assert_clean_error(run_cli("predict", exported, infer_data["frames"], "--runtime", "torch"),
+                       "runs with onnxruntime or openvino")
+    assert_clean_error(run_cli("predict", exported, infer_data["frames"], "--runtime", "tvm"),
+                       "--runtime")
+
+
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")
+def test_openvino_refuses_foreign_broken_and_tampered_files(tmp_path, exported, infer_data):
+    from evgrasp.inference.openvino_runtime import OpenVinoBackend
+
+    foreign = tmp_path / "other.onnx"
+    net = torch.nn.Sequential(torch.nn.Conv2d(3, 4, 3), torch.nn.Flatten())
+    torch.onnx.export(net, (torch.zeros(1, 3, 8, 8),), str(foreign), dynamo=False)
+    with pytest.raises(EvgraspError, match="not an ONNX model exported by evgrasp"):
+        OpenVinoBackend(foreign)
+    broken = tmp_path / "broken.onnx"
+    broken.write_bytes(exported.read_bytes()[:5000])
+    assert_clean_error(run_cli("predict", broken, infer_data["frames"], "--runtime", "openvino"),
+                       "broken.onnx", "not a readable ONNX model")
+    model = onnx.load(str(exported))
+    model.graph.input[0].type.tensor_type.shape.dim[2].dim_value = 64
+    tampered = tmp_path / "tampered.onnx"
+    onnx.save(model, str(tampered))
+    with pytest.raises(EvgraspError, match="does not match the metadata"):
+        OpenVinoBackend(tampered)
+    with pytest.raises(EvgraspError, match="precision must be one of fp32, bf16"):
+        OpenVinoBackend(exported, precision="int4")
