@@ -115,3 +115,19 @@ def test_openvino_refuses_foreign_broken_and_tampered_files(tmp_path, exported, 
         OpenVinoBackend(tampered)
     with pytest.raises(EvgraspError, match="precision must be one of fp32, bf16"):
         OpenVinoBackend(exported, precision="int4")
+
+
+@pytest.mark.parametrize("runtime", ["onnxruntime", "openvino"])
+def test_an_onnx_model_runs_without_importing_pytorch(exported, infer_data, runtime, tmp_path):
+    """README: .onnx files do not import PyTorch (a deployment may not have it)."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from evgrasp.cli import main; "
+            f"rc = main(['predict', {str(exported)!r}, {str(infer_data['frames'])!r}, "
+            f"'--runtime', {runtime!r}, '--quiet', '--out', {str(tmp_path / 'p.csv')!r}]); "
+            "print(rc, sorted(m for m in ('torch', 'onnxruntime', 'openvino') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.split(maxsplit=1)
+    assert out[0] == "0" and "torch" not in out[1] and runtime in out[1]
+    assert len((tmp_path / "p.csv").read_text().splitlines()) == 27
