@@ -2,8 +2,9 @@
 
 OpenVINO reads the ONNX file itself (our metadata arrives in the model's ``framework`` runtime
 info) and compiles it for the CPU. With ``precision="bf16"`` it runs the convolutions and dense
-layers in bfloat16 on AMX or AVX-512 BF16 units: at 224 x 224 about 3x faster than ONNX Runtime
-fp32 on a Sapphire Rapids core (BENCHMARKS.md), with outputs within bf16 rounding of fp32.
+layers in bfloat16 on AMX or AVX-512 BF16 units: at 224 x 224 inference alone about 3x faster
+than ONNX Runtime fp32 on the project's 2-core AMX Xeon, 2.2-2.7x end to end (BENCHMARKS.md),
+with outputs within bf16 rounding of fp32.
 ``precision="fp32"`` pins f32 explicitly, because OpenVINO's own default on such CPUs is bf16.
 """
 
