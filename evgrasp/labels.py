@@ -66,6 +66,8 @@ def read_labels_csv(path: str | os.PathLike, sensor_size: tuple[int, int] | None
     """Parse a labels CSV; any row that does not parse is a :class:`FormatError` naming the row.
 
     With ``sensor_size`` (width, height), a corner outside ``[0, width] x [0, height]`` is an error.
+    A valid file is converted and checked as whole columns; only when a check fails are the rows
+    walked one by one, to name the first bad row and its problem.
     """
     path = Path(path)
     try:
@@ -75,37 +77,57 @@ def read_labels_csv(path: str | os.PathLike, sensor_size: tuple[int, int] | None
     rows = list(csv.reader(text.splitlines()))
     if not rows or [c.strip() for c in rows[0]] != HEADER:
         raise FormatError(path, f"row 1: header must be {','.join(HEADER)}")
-    ts, names, rects = [], [], []
-    for n, row in enumerate(rows[1:], start=2):
-        if not row or all(not c.strip() for c in row):
-            continue
-        if len(row) != len(HEADER):
-            raise FormatError(path, f"row {n}: expected {len(HEADER)} fields, found {len(row)}")
-        try:
-            t = int(row[0])
-        except ValueError:
-            raise FormatError(path, f"row {n}: t_us {row[0]!r} is not an integer") from None
-        name = row[1].strip()
-        if not name:
-            raise FormatError(path, f"row {n}: empty class name")
-        try:
-            corners = np.array([float(v) for v in row[2:]], np.float64).reshape(4, 2)
-        except ValueError:
-            raise FormatError(path, f"row {n}: a corner is not a number") from None
-        if not np.all(np.isfinite(corners)):
-            raise FormatError(path, f"row {n}: a corner is not finite")
-        if sensor_size is not None:
-            w, h = sensor_size
-            if (corners[:, 0].min() < 0 or corners[:, 0].max() > w
-                    or corners[:, 1].min() < 0 or corners[:, 1].max() > h):
-                raise FormatError(path, f"row {n}: rectangle outside the {w} x {h} sensor")
-        ts.append(t)
-        names.append(name)
-        rects.append(corners)
-    t_arr = np.asarray(ts, np.int64)
+    numbered = [(n, row) for n, row in enumerate(rows[1:], start=2) if "".join(row).strip()]
+    body = [row for _, row in numbered]
+    try:
+        if body and set(map(len, body)) != {len(HEADER)}:
+            raise ValueError
+        t_arr = np.array([int(row[0]) for row in body], np.int64)
+        names = [row[1].strip() for row in body]
+        corners = np.array([row[2:] for row in body], np.float64).reshape(-1, 4, 2)
+        if not all(names) or not _corners_ok(corners, sensor_size):
+            raise ValueError
+    except (ValueError, OverflowError):
+        for n, row in numbered:  # raises at the first bad row
+            _check_row(path, n, row, sensor_size)
+        raise FormatError(path, "labels do not parse") from None  # every row passed alone
     order = np.argsort(t_arr, kind="stable")
-    rect_arr = np.asarray(rects, np.float32).reshape(-1, 4, 2)[order]
-    return GraspLabels(t_arr[order], [names[i] for i in order], rect_arr)
+    return GraspLabels(t_arr[order], [names[i] for i in order],
+                       corners.astype(np.float32)[order])
+
+
+def _corners_ok(corners: np.ndarray, sensor_size: tuple[int, int] | None) -> bool:
+    """All corners (M, 4, 2) finite and, with ``sensor_size``, on the sensor."""
+    if not np.isfinite(corners).all():
+        return False
+    if sensor_size is None or len(corners) == 0:
+        return True
+    w, h = sensor_size
+    xs, ys = corners[..., 0], corners[..., 1]
+    return bool(xs.min() >= 0 and xs.max() <= w and ys.min() >= 0 and ys.max() <= h)
+
+
+def _check_row(path: Path, n: int, row: list[str], sensor_size: tuple[int, int] | None) -> None:
+    """Raise the :class:`FormatError` of CSV row ``n``'s first problem, if it has one."""
+    if len(row) != len(HEADER):
+        raise FormatError(path, f"row {n}: expected {len(HEADER)} fields, found {len(row)}")
+    try:
+        t = int(row[0])
+    except ValueError:
+        raise FormatError(path, f"row {n}: t_us {row[0]!r} is not an integer") from None
+    if not -(1 << 63) <= t < (1 << 63):
+        raise FormatError(path, f"row {n}: t_us {row[0]!r} is out of the int64 range")
+    if not row[1].strip():
+        raise FormatError(path, f"row {n}: empty class name")
+    try:
+        corners = np.array([float(v) for v in row[2:]], np.float64).reshape(1, 4, 2)
+    except ValueError:
+        raise FormatError(path, f"row {n}: a corner is not a number") from None
+    if not np.isfinite(corners).all():
+        raise FormatError(path, f"row {n}: a corner is not finite")
+    if not _corners_ok(corners, sensor_size):
+        w, h = sensor_size
+        raise FormatError(path, f"row {n}: rectangle outside the {w} x {h} sensor")
 
 
 def write_labels_csv(path: str | os.PathLike, t_us: np.ndarray, class_names: list[str],
