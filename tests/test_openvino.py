@@ -131,3 +131,21 @@ def test_an_onnx_model_runs_without_importing_pytorch(exported, infer_data, runt
                          check=True).stdout.split(maxsplit=1)
     assert out[0] == "0" and "torch" not in out[1] and runtime in out[1]
     assert len((tmp_path / "p.csv").read_text().splitlines()) == 27
+
+
+def test_bf16_on_a_cpu_without_bf16_units_is_announced(exported, frames, monkeypatch):
+    """A CPU without AMX / AVX-512 BF16 (simulated at OpenVINO's boundary: what it reports)
+    gets a warning that bf16 falls back to fp32; the model still loads and runs."""
+    from evgrasp.inference.spec import InferenceWarning
+
+    real = ov.Core.get_property
+
+    def no_bf16(self, device, name, *args):
+        if name == "OPTIMIZATION_CAPABILITIES":
+            return [c for c in real(self, device, name) if c != "BF16"]
+        return real(self, device, name, *args)
+
+    monkeypatch.setattr(ov.Core, "get_property", no_bf16)
+    with pytest.warns(InferenceWarning, match="no bf16 units; OpenVINO runs it in fp32"):
+        p = Predictor.from_checkpoint(exported, runtime="openvino", precision="bf16")
+    assert len(p.predict_frames(frames[:3])) == 3
