@@ -6,7 +6,8 @@ CPU's measured matmul peak.
     .venv/bin/python tools/bench_infer.py [--threads 2] [--sizes 224,96] [--repeats 60]
 
 Windows are the 20 ms windows of a real DAVIS346 recording (../shared/data), each pushed through
-a StreamEncoder and then predicted, timed end to end. Prints a Markdown table.
+a StreamEncoder and then predicted, timed end to end: back to back, and paced at one window per
+20 ms as a camera delivers them. Prints a Markdown table.
 """
 
 from __future__ import annotations
@@ -132,6 +133,29 @@ def latency(predictor: Predictor, pieces: list, sensor_size, repeats: int) -> np
     return np.asarray(out[2:])  # the first windows include one-off allocation
 
 
+def paced_latency(predictor: Predictor, pieces: list, sensor_size, repeats: int,
+                  period_s: float = 0.02) -> np.ndarray:
+    """As :func:`latency`, but one window every ``period_s`` (the camera's pace) instead of
+    back to back: between windows the inference threads idle, as in ``evgrasp stream``, and
+    waking them costs time on this VM that a back-to-back loop never sees."""
+    cfg = EncoderConfig()
+    out: list[float] = []
+    tick = time.perf_counter()
+    while len(out) < repeats + 2:
+        enc = StreamEncoder(cfg, sensor_size)
+        for piece in pieces:
+            tick += period_s
+            delay = tick - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            t = time.perf_counter()
+            frames, _, _ = enc.push(piece)
+            if len(frames):
+                predictor.predict_frames(frames[-1:], sensor_size=sensor_size)
+                out.append((time.perf_counter() - t) * 1e3)
+    return np.asarray(out[2:])
+
+
 def encode_only(pieces: list, sensor_size, repeats: int) -> np.ndarray:
     out = []
     while len(out) < repeats:
@@ -214,10 +238,11 @@ def main() -> int:
           f"memory bandwidth (256 MiB copy, best of 5): {bandwidth:.1f} GB/s")
     print(f"Windows: 20 ms windows of {RECORDING.name} ({len(events) / len(pieces):.0f} events "
           f"per window), encoded frequency+SAE+LIF at {sensor[0]}x{sensor[1]}\n")
-    print("| input | path | latency median (ms) | latency p99 (ms) | batch 16 (frames/s) | "
-          "batch 64 (frames/s) | GFLOP/frame | compute limit (ms) | median / limit | "
-          "roofline limit (ms) | median / roofline | peak next to it (GFLOP/s) |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| input | path | latency median (ms) | latency p99 (ms) | paced median (ms) | "
+          "paced p99 (ms) | batch 16 (frames/s) | batch 64 (frames/s) | GFLOP/frame | "
+          "compute limit (ms) | median / limit | roofline limit (ms) | median / roofline | "
+          "peak next to it (GFLOP/s) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     summaries: list[str] = []
     with tempfile.TemporaryDirectory() as tmp:
         for size in sizes:
@@ -253,6 +278,7 @@ def main() -> int:
                 # up to 2x within minutes, which a peak taken once per run would not follow
                 peak = matmul_peak(dtype, seconds=1.0)
                 lat = latency(Predictor(spec, backend), pieces, sensor, args.repeats)
+                paced = paced_latency(Predictor(spec, backend), pieces, sensor, args.repeats)
                 peak = max(peak, matmul_peak(dtype, seconds=1.0))
                 if dtype == torch.float32:
                     fp32_peaks.append(peak)
@@ -261,15 +287,17 @@ def main() -> int:
                 roof = roofline_ms(net, size, peak, bandwidth, dense_bytes.get(name, 4))
                 med = float(np.median(lat))
                 print(f"| {size[0]}x{size[1]} | {name} | {med:.1f} | "
-                      f"{np.percentile(lat, 99):.1f} | {tp[0]:.0f} | {tp[1]:.0f} | "
+                      f"{np.percentile(lat, 99):.1f} | {np.median(paced):.1f} | "
+                      f"{np.percentile(paced, 99):.1f} | {tp[0]:.0f} | {tp[1]:.0f} | "
                       f"{flops / 1e9:.2f} | {limit:.1f} | {med / limit:.1f}x | {roof:.1f} | "
                       f"{med / roof:.1f}x | {peak:.0f} |", flush=True)
-                results.append((med, name, med / limit))
-            med, name, ratio = min(results)
+                results.append((med, name, med / limit, float(np.median(paced))))
+            med, name, ratio, paced_med = min(results)
             fp32_limit = flops / (max(fp32_peaks) * 1e9) * 1e3
-            summaries.append(f"{size[0]}x{size[1]}: fastest {name}, {med:.1f} ms median = "
-                             f"{ratio:.1f}x the FLOP limit at its own precision's peak, "
-                             f"{med / fp32_limit:.1f}x the fp32 FLOP limit ({fp32_limit:.1f} ms)")
+            summaries.append(f"{size[0]}x{size[1]}: fastest {name}, {med:.1f} ms median "
+                             f"({paced_med:.1f} paced) = {ratio:.1f}x the FLOP limit at its own "
+                             f"precision's peak, {med / fp32_limit:.1f}x the fp32 FLOP limit "
+                             f"({fp32_limit:.1f} ms)")
     enc_ms = encode_only(pieces, sensor, args.repeats)
     print(f"\nEncode alone (StreamEncoder.push of one window's events): median "
           f"{np.median(enc_ms):.2f} ms, p99 {np.percentile(enc_ms, 99):.2f} ms; preprocessing "
