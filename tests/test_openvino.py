@@ -83,9 +83,25 @@ def test_cli_predict_and_stream_with_openvino(exported, infer_data, frames):
     assert all(r["class"] in ("cup", "pen") for r in lines[:-1])
 
 
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_a_checkpoint_runs_with_openvino_converted_in_memory(infer_data, frames, precision):
+    """No export step: the checkpoint's network goes through openvino.convert_model."""
+    ref = Predictor.from_checkpoint(infer_data["ckpt"]).predict_frames(frames)
+    p = Predictor.from_checkpoint(infer_data["ckpt"], runtime="openvino", precision=precision)
+    assert p.backend.name == f"openvino-{precision}"
+    assert p.spec == Predictor.from_checkpoint(infer_data["ckpt"]).spec
+    atol = TOLERANCE if precision == "fp32" else 0.05
+    for batch_size in (1, 5, 64):
+        got = p.predict_frames(frames, batch_size=batch_size)
+        np.testing.assert_allclose(got.prob, ref.prob, atol=atol)
+        np.testing.assert_allclose(got.box / 346, ref.box / 346, atol=atol if atol < 0.03 else 0.03)
+        clear = ref.prob > 0.9
+        np.testing.assert_array_equal(got.class_id[clear], ref.class_id[clear])
+
+
 def test_runtime_and_model_kind_must_fit(exported, infer_data):
     assert_clean_error(run_cli("predict", infer_data["ckpt"], infer_data["frames"],
-                               "--runtime", "openvino"), "export the checkpoint first")
+                               "--runtime", "onnxruntime"), "export the checkpoint first")
     assert_clean_error(run_cli("predict", exported, infer_data["frames"], "--precision", "bf16"),
                        "ONNX Runtime runs fp32 only", "--runtime openvino")
     assert_clean_error(run_cli("predict", exported, infer_data["frames"], "--runtime", "torch"),

@@ -6,6 +6,7 @@ layers in bfloat16 on AMX or AVX-512 BF16 units: at 224 x 224 inference alone ab
 than ONNX Runtime fp32 on the project's 2-core AMX Xeon, 2.2-2.7x end to end (BENCHMARKS.md),
 with outputs within bf16 rounding of fp32.
 ``precision="fp32"`` pins f32 explicitly, because OpenVINO's own default on such CPUs is bf16.
+A Lightning checkpoint runs too: its network is converted in memory (:meth:`OpenVinoBackend.from_module`).
 """
 
 from __future__ import annotations
@@ -47,13 +48,12 @@ class OpenVinoBackend:
 
     ``threads`` is the inference thread count (default: the usable cores); one stream, tuned
     for latency, since a robot wants each window's answer as soon as possible.
+    :meth:`from_module` converts a checkpoint's network in memory instead of reading a file.
     """
 
     def __init__(self, path: str | os.PathLike, threads: int | None = None,
                  precision: str = "fp32", spec: ModelSpec | None = None):
-        if precision not in PRECISIONS:
-            raise EvgraspError(f"precision must be one of {', '.join(PRECISIONS)}, "
-                               f"not {precision!r}")
+        _check_precision(precision)
         ov = _ov()
         path = Path(path)
         if not path.is_file():
@@ -64,14 +64,37 @@ class OpenVinoBackend:
         except Exception as exc:  # noqa: BLE001 - OpenVINO raises its own exception types
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
             raise EvgraspError(f"{path}: not a readable ONNX model ({first[:160]})") from None
-        self.spec = spec or ModelSpec.from_metadata(str(path), _framework_metadata(model))
+        spec = spec or ModelSpec.from_metadata(str(path), _framework_metadata(model))
         shape = [d.get_length() if d.is_static else "batch"
                  for d in model.inputs[0].get_partial_shape()] if model.inputs else []
-        check_graph_io(path, self.spec, len(model.inputs), len(model.outputs), shape)
+        check_graph_io(path, spec, len(model.inputs), len(model.outputs), shape)
+        self._compile(core, model, spec, threads, precision, str(path))
+
+    @classmethod
+    def from_module(cls, spec: ModelSpec, net, threads: int | None = None,
+                    precision: str = "fp32", where: str = "model") -> OpenVinoBackend:
+        """Convert a PyTorch network (a checkpoint's) with ``openvino.convert_model``, batch axis
+        dynamic; about 1.5 s at 224 x 224, which an exported ``.onnx`` file saves."""
+        _check_precision(precision)
+        ov = _ov()
+        import torch
+
+        shape = [spec.in_channels, *spec.input_size]
+        with warnings.catch_warnings():  # OpenVINO traces with torch.jit.trace (deprecated)
+            warnings.simplefilter("ignore", DeprecationWarning)
+            model = ov.convert_model(net.eval(), example_input=torch.zeros(1, *shape),
+                                     input=[ov.PartialShape([-1, *shape])])
+        backend = cls.__new__(cls)
+        backend._compile(ov.Core(), model, spec, threads, precision, where)
+        return backend
+
+    def _compile(self, core, model, spec: ModelSpec, threads: int | None, precision: str,
+                 where: str) -> None:
         if precision == "bf16" and "BF16" not in core.get_property("CPU",
                                                                    "OPTIMIZATION_CAPABILITIES"):
-            warnings.warn(f"{path}: this CPU has no bf16 units; OpenVINO runs it in fp32",
-                          InferenceWarning, stacklevel=2)
+            warnings.warn(f"{where}: this CPU has no bf16 units; OpenVINO runs it in fp32",
+                          InferenceWarning, stacklevel=3)
+        self.spec = spec
         self.threads = int(threads or usable_cores())
         compiled = core.compile_model(model, "CPU", {
             "INFERENCE_PRECISION_HINT": PRECISIONS[precision],
@@ -90,3 +113,8 @@ class OpenVinoBackend:
         # copies: the request reuses its output buffers on the next call
         logits, box = (np.array(result[o], np.float32) for o in self.outputs)
         return logits, box
+
+
+def _check_precision(precision: str) -> None:
+    if precision not in PRECISIONS:
+        raise EvgraspError(f"precision must be one of {', '.join(PRECISIONS)}, not {precision!r}")

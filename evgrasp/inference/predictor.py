@@ -156,8 +156,9 @@ class Predictor:
         """Load a Lightning ``.ckpt`` (safely, see :mod:`.checkpoint`) or an exported ``.onnx``.
 
         ``runtime``: ``"torch"`` (the default for a ``.ckpt``), ``"onnxruntime"`` (the default for
-        a ``.onnx``) or ``"openvino"`` (a ``.onnx``; fp32 or bf16). ``precision`` is fp32 or bf16
-        for PyTorch and OpenVINO; ONNX Runtime runs fp32 only.
+        a ``.onnx``; exported models only) or ``"openvino"`` (either; a checkpoint's network is
+        converted in memory). ``precision`` is fp32 or bf16 for PyTorch and OpenVINO; ONNX
+        Runtime runs fp32 only.
         """
         path = Path(path)
         is_onnx = path.suffix.lower() == ".onnx"
@@ -167,9 +168,9 @@ class Predictor:
         if is_onnx and runtime == "torch":
             raise EvgraspError(f"{path}: an ONNX model runs with onnxruntime or openvino, "
                                "not torch")
-        if not is_onnx and runtime != "torch":
-            raise EvgraspError(f"{path}: {runtime} runs exported models; export the checkpoint "
-                               f"first (evgrasp export {path} model.onnx)")
+        if not is_onnx and runtime == "onnxruntime":
+            raise EvgraspError(f"{path}: ONNX Runtime runs exported models; export the "
+                               f"checkpoint first (evgrasp export {path} model.onnx)")
         if runtime == "onnxruntime":
             if precision != "fp32":
                 raise EvgraspError(f"{path}: ONNX Runtime runs fp32 only (for bf16 use "
@@ -178,7 +179,7 @@ class Predictor:
 
             backend = OnnxBackend(path, threads=threads)
             return cls(backend.spec, backend, str(path), resize_sensor)
-        if runtime == "openvino":
+        if runtime == "openvino" and is_onnx:
             from evgrasp.inference.openvino_runtime import OpenVinoBackend
 
             backend = OpenVinoBackend(path, threads=threads, precision=precision)
@@ -190,6 +191,11 @@ class Predictor:
         if threads:
             torch.set_num_threads(int(threads))
         spec, net = load_checkpoint(path)
+        if runtime == "openvino":  # the checkpoint's network, converted in memory
+            from evgrasp.inference.openvino_runtime import OpenVinoBackend
+
+            backend = OpenVinoBackend.from_module(spec, net, threads, precision, str(path))
+            return cls(spec, backend, str(path), resize_sensor)
         return cls(spec, TorchBackend(net, precision, channels_last), str(path), resize_sensor)
 
     @property
