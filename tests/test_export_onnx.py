@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 
 import h5py
@@ -15,7 +16,6 @@ from test_infer_support import CLASSES, INPUT_SIZE, infer_inputs
 from evgrasp.errors import EvgraspError
 from evgrasp.inference import Predictor
 from evgrasp.inference.onnx_export import TOLERANCE
-from evgrasp.inference.onnx_runtime import OnnxBackend
 
 
 @pytest.fixture(scope="session")
@@ -66,23 +66,28 @@ def test_predict_takes_the_onnx_file(exported, infer_data):
 
 
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")
-def test_foreign_and_broken_onnx_files_are_refused(tmp_path, infer_data, exported):
+@pytest.mark.parametrize("runtime", [
+    "onnxruntime",
+    pytest.param("openvino", marks=pytest.mark.skipif(
+        importlib.util.find_spec("openvino") is None, reason="needs evgrasp[openvino]"))])
+def test_foreign_and_broken_onnx_files_are_refused(tmp_path, infer_data, exported, runtime):
+    """The same refusals from both runtimes that run exported models."""
     foreign = tmp_path / "other.onnx"
     net = torch.nn.Sequential(torch.nn.Conv2d(3, 4, 3), torch.nn.Flatten())
     torch.onnx.export(net, (torch.zeros(1, 3, 8, 8),), str(foreign), dynamo=False)
     with pytest.raises(EvgraspError, match="not an ONNX model exported by evgrasp"):
-        OnnxBackend(foreign)
+        Predictor.from_checkpoint(foreign, runtime=runtime)
     broken = tmp_path / "broken.onnx"
     broken.write_bytes(exported.read_bytes()[:5000])
-    assert_clean_error(run_cli("predict", broken, infer_data["frames"]), "broken.onnx",
-                       "not a readable ONNX model")
+    assert_clean_error(run_cli("predict", broken, infer_data["frames"], "--runtime", runtime),
+                       "broken.onnx", "not a readable ONNX model")
     # our metadata on a graph with another input shape
     model = onnx.load(str(exported))
     model.graph.input[0].type.tensor_type.shape.dim[2].dim_value = 64
     tampered = tmp_path / "tampered.onnx"
     onnx.save(model, str(tampered))
     with pytest.raises(EvgraspError, match="does not match the metadata"):
-        OnnxBackend(tampered)
+        Predictor.from_checkpoint(tampered, runtime=runtime)
 
 
 def test_export_refuses_existing_output_and_onnx_input(exported, infer_data, tmp_path, capsys):

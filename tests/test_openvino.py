@@ -8,9 +8,7 @@ import json
 
 import h5py
 import numpy as np
-import onnx
 import pytest
-import torch
 from conftest import assert_clean_error, run_cli
 from test_infer_support import infer_inputs
 
@@ -110,25 +108,10 @@ def test_runtime_and_model_kind_must_fit(exported, infer_data):
                        "--runtime")
 
 
-@pytest.mark.filterwarnings("ignore::DeprecationWarning")
-def test_openvino_refuses_foreign_broken_and_tampered_files(tmp_path, exported, infer_data):
+def test_an_unknown_openvino_precision_is_refused(exported):
+    """(Foreign, truncated and tampered files: test_export_onnx, for both ONNX runtimes.)"""
     from evgrasp.inference.openvino_runtime import OpenVinoBackend
 
-    foreign = tmp_path / "other.onnx"
-    net = torch.nn.Sequential(torch.nn.Conv2d(3, 4, 3), torch.nn.Flatten())
-    torch.onnx.export(net, (torch.zeros(1, 3, 8, 8),), str(foreign), dynamo=False)
-    with pytest.raises(EvgraspError, match="not an ONNX model exported by evgrasp"):
-        OpenVinoBackend(foreign)
-    broken = tmp_path / "broken.onnx"
-    broken.write_bytes(exported.read_bytes()[:5000])
-    assert_clean_error(run_cli("predict", broken, infer_data["frames"], "--runtime", "openvino"),
-                       "broken.onnx", "not a readable ONNX model")
-    model = onnx.load(str(exported))
-    model.graph.input[0].type.tensor_type.shape.dim[2].dim_value = 64
-    tampered = tmp_path / "tampered.onnx"
-    onnx.save(model, str(tampered))
-    with pytest.raises(EvgraspError, match="does not match the metadata"):
-        OpenVinoBackend(tampered)
     with pytest.raises(EvgraspError, match="precision must be one of fp32, bf16"):
         OpenVinoBackend(exported, precision="int4")
 
