@@ -115,45 +115,32 @@ def windows_of_recording() -> list:
     return [events[int(a):int(b)] for a, b in zip([0, *cuts[:-1]], cuts, strict=True)], events
 
 
-def latency(predictor: Predictor, pieces: list, sensor_size, repeats: int) -> np.ndarray:
+def latency(predictor: Predictor, pieces: list, sensor_size, repeats: int,
+            period_s: float = 0.0) -> np.ndarray:
     """Milliseconds per window for encode (StreamEncoder.push) + preprocess + inference.
 
+    Back to back, or with ``period_s`` one window every ``period_s`` (the camera's pace):
+    between windows the inference threads then idle, as in ``evgrasp stream``, and waking them
+    costs time on this VM that a back-to-back loop never sees.
     One path at a time: interleaving paths window by window makes PyTorch's and ONNX Runtime's
     spinning thread pools fight over the cores and slows every path 1.5-3x."""
-    cfg = EncoderConfig()
-    out = []
-    while len(out) < repeats + 2:
-        enc = StreamEncoder(cfg, sensor_size)
-        for piece in pieces:
-            t = time.perf_counter()
-            frames, _, _ = enc.push(piece)
-            if len(frames):
-                predictor.predict_frames(frames[-1:], sensor_size=sensor_size)
-                out.append((time.perf_counter() - t) * 1e3)
-    return np.asarray(out[2:])  # the first windows include one-off allocation
-
-
-def paced_latency(predictor: Predictor, pieces: list, sensor_size, repeats: int,
-                  period_s: float = 0.02) -> np.ndarray:
-    """As :func:`latency`, but one window every ``period_s`` (the camera's pace) instead of
-    back to back: between windows the inference threads idle, as in ``evgrasp stream``, and
-    waking them costs time on this VM that a back-to-back loop never sees."""
     cfg = EncoderConfig()
     out: list[float] = []
     tick = time.perf_counter()
     while len(out) < repeats + 2:
         enc = StreamEncoder(cfg, sensor_size)
         for piece in pieces:
-            tick += period_s
-            delay = tick - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)
+            if period_s:
+                tick += period_s
+                delay = tick - time.perf_counter()
+                if delay > 0:
+                    time.sleep(delay)
             t = time.perf_counter()
             frames, _, _ = enc.push(piece)
             if len(frames):
                 predictor.predict_frames(frames[-1:], sensor_size=sensor_size)
                 out.append((time.perf_counter() - t) * 1e3)
-    return np.asarray(out[2:])
+    return np.asarray(out[2:])  # the first windows include one-off allocation
 
 
 def encode_only(pieces: list, sensor_size, repeats: int) -> np.ndarray:
@@ -244,6 +231,7 @@ def main() -> int:
           "peak next to it (GFLOP/s) |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     summaries: list[str] = []
+    with_openvino = openvino_installed()
     with tempfile.TemporaryDirectory() as tmp:
         for size in sizes:
             torch.manual_seed(0)
@@ -264,7 +252,7 @@ def main() -> int:
                       torch.float32),
                      ("ONNX Runtime fp32, int8 dense (`--int8-dense`)",
                       OnnxBackend(int8_path, threads=args.threads), torch.float32)]
-            if openvino_installed():
+            if with_openvino:
                 paths += [("OpenVINO fp32 (`--runtime openvino`)",
                            OpenVinoBackend(onnx_path, args.threads, "fp32"), torch.float32),
                           ("OpenVINO bf16 (`--runtime openvino --precision bf16`)",
@@ -278,7 +266,8 @@ def main() -> int:
                 # up to 2x within minutes, which a peak taken once per run would not follow
                 peak = matmul_peak(dtype, seconds=1.0)
                 lat = latency(Predictor(spec, backend), pieces, sensor, args.repeats)
-                paced = paced_latency(Predictor(spec, backend), pieces, sensor, args.repeats)
+                paced = latency(Predictor(spec, backend), pieces, sensor, args.repeats,
+                                period_s=0.02)
                 peak = max(peak, matmul_peak(dtype, seconds=1.0))
                 if dtype == torch.float32:
                     fp32_peaks.append(peak)
