@@ -86,7 +86,7 @@ def _model_options(parser: argparse.ArgumentParser) -> None:
                         help="accept a sensor other than the model's training sensor (resized)")
     parser.add_argument("--runtime", choices=("torch", "onnxruntime", "openvino"),
                         help="what runs MODEL (default: torch for .ckpt, onnxruntime for .onnx; "
-                             "openvino runs .onnx, needs evgrasp[openvino])")
+                             "openvino runs either, needs evgrasp[openvino])")
     parser.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
                         help="fp32 or bf16 for torch and openvino (default fp32)")
     parser.add_argument("--threads", type=_positive, metavar="N",
