@@ -34,6 +34,13 @@ def read_onnx_spec(path: str | os.PathLike) -> ModelSpec:
     return OnnxBackend(path).spec
 
 
+def unreadable_model(path: Path, exc: Exception) -> EvgraspError:
+    """Our one-line error for an ONNX file a runtime cannot load: the first line of its
+    message (runtimes raise their own exception types, often with pages of detail)."""
+    first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    return EvgraspError(f"{path}: not a readable ONNX model ({first[:160]})")
+
+
 def check_graph_io(path: Path, spec: ModelSpec, n_inputs: int, n_outputs: int,
                    input_shape: list) -> None:
     """An exported grasp model has one input (batch, C, H, W) matching its metadata and two
@@ -72,8 +79,7 @@ class OnnxBackend:
             self.session = ort.InferenceSession(os.fspath(path), opts,
                                                 providers=["CPUExecutionProvider"])
         except Exception as exc:  # noqa: BLE001 - ORT raises its own exception types
-            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise EvgraspError(f"{path}: not a readable ONNX model ({first[:160]})") from None
+            raise unreadable_model(path, exc) from None
         meta = self.session.get_modelmeta().custom_metadata_map
         self.spec = spec or ModelSpec.from_metadata(str(path), meta)
         inputs, outputs = self.session.get_inputs(), self.session.get_outputs()

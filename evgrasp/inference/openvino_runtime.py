@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from evgrasp.errors import EvgraspError
-from evgrasp.inference.onnx_runtime import check_graph_io
+from evgrasp.inference.onnx_runtime import check_graph_io, unreadable_model
 from evgrasp.inference.spec import InferenceWarning, ModelSpec
 from evgrasp.utils import usable_cores
 
@@ -62,8 +62,7 @@ class OpenVinoBackend:
         try:
             model = core.read_model(os.fspath(path))
         except Exception as exc:  # noqa: BLE001 - OpenVINO raises its own exception types
-            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise EvgraspError(f"{path}: not a readable ONNX model ({first[:160]})") from None
+            raise unreadable_model(path, exc) from None
         spec = spec or ModelSpec.from_metadata(str(path), _framework_metadata(model))
         shape = [d.get_length() if d.is_static else "batch"
                  for d in model.inputs[0].get_partial_shape()] if model.inputs else []
