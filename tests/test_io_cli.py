@@ -108,3 +108,30 @@ assert abs(scipy.linalg.det(np.eye(3)) - 1.0) < 1e-12
 """
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
+
+
+@pytest.mark.parametrize("preset", [None, "2"])
+def test_cli_start_up_starts_numpy_with_one_openblas_thread_unless_set(preset):
+    """``import evgrasp.cli`` does not import NumPy, so the command can default OpenBLAS to one
+    thread (no idle worker spinning on the other core); a value the user set is kept."""
+    import os
+    import subprocess
+    import sys
+
+    code = """
+import os, sys
+import evgrasp.cli
+assert "numpy" not in sys.modules, "evgrasp.cli imported NumPy"
+evgrasp.cli._openblas_single_thread()
+import numpy
+print(os.environ["OPENBLAS_NUM_THREADS"], len(os.listdir("/proc/self/task")))
+"""
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    if preset:
+        env["OPENBLAS_NUM_THREADS"] = preset
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert proc.returncode == 0, proc.stderr
+    value, threads = proc.stdout.split()
+    assert value == (preset or "1")
+    if not preset:
+        assert threads == "1"  # the interpreter's own thread only: no OpenBLAS workers

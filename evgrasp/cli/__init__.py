@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from collections.abc import Sequence
 
@@ -65,6 +66,18 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+def _openblas_single_thread() -> None:
+    """Default NumPy's OpenBLAS to one thread in the command's process (and its children).
+
+    At ``import numpy`` OpenBLAS starts a worker per core that spins while idle: 0.1 s of CPU
+    taken from the other core during an encode, whose work is in Numba, LZ4 and LZF, and no
+    evgrasp command does large NumPy matrix products (PyTorch has its own thread pool). It only
+    works before NumPy is imported, hence here; a value the user set is kept.
+    """
+    if "numpy" not in sys.modules:
+        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+
 def _numba_without_scipy() -> None:
     """Import Numba without the SciPy imports it makes only to check versions and BLAS.
 
@@ -89,6 +102,7 @@ def _numba_without_scipy() -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    _openblas_single_thread()
     _numba_without_scipy()
     try:
         if argv and argv[0] in LIGHTNING_COMMANDS:
