@@ -182,6 +182,9 @@ def main() -> None:
             path = Path(tmp) / "events.aedat4"
             write_recording(path, ev, ev.sensor_size, "bench")
             row = {"workload": f"{name} ({n / 1e6:.1f} M events, {(ev.t[-1] - ev.t[0]) / 1e6:.1f} s)"}
+            # the command pays per frame too (closing, LZF, HDF5), whatever its events
+            n_frames = int(ev.t[-1] - ev.t[0]) // WINDOW_US + 1
+            row["frames written (events per frame)"] = f"{n_frames:,} ({n / n_frames:,.0f})"
             row["ours 3 channels"] = bench_ours(ev, ("frequency", "sae", "lif"), args.repeat)
             row["ours frequency + SAE"] = bench_ours(ev, ("frequency", "sae"), args.repeat)
             rate, wall_rate, peak = bench_command(path, n, args.repeat)
