@@ -110,6 +110,28 @@ assert abs(scipy.linalg.det(np.eye(3)) - 1.0) < 1e-12
     assert proc.returncode == 0, proc.stderr
 
 
+def test_cli_start_up_loads_numba_without_collecting_then_freezes_it():
+    """A fresh command process loads Numba with the collector off, freezes the loaded objects
+    and turns the collector back on; where Numba is already loaded nothing changes."""
+    import subprocess
+    import sys
+
+    code = """
+import gc, sys
+from evgrasp.cli import _start_up
+before = gc.get_stats()[0]["collections"]
+_start_up()
+assert "numba" in sys.modules and gc.isenabled()
+assert gc.get_stats()[0]["collections"] == before, "collected while Numba loaded"
+frozen = gc.get_freeze_count()
+assert frozen > 100_000, frozen
+_start_up()  # Numba loaded: no second freeze
+assert gc.get_freeze_count() == frozen and gc.isenabled()
+"""
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+
+
 @pytest.mark.parametrize("preset", [None, "2"])
 def test_cli_start_up_starts_numpy_with_one_openblas_thread_unless_set(preset):
     """``import evgrasp.cli`` does not import NumPy, so the command can default OpenBLAS to one

@@ -9,6 +9,7 @@ with ``set_defaults(func=...)``; ``func(args)`` returns an exit status. ``fit``,
 from __future__ import annotations
 
 import argparse
+import gc
 import importlib
 import os
 import sys
@@ -100,10 +101,32 @@ def _numba_without_scipy() -> None:
             del sys.modules[hidden]
 
 
+def _start_up() -> None:
+    """Prepare a fresh command process: OpenBLAS, then Numba, with the cyclic garbage
+    collector off while they load.
+
+    The imports create several hundred thousand objects that live as long as the process;
+    collecting while they are made found nothing to free and cost 40-50 ms of the 0.6 s
+    start-up (measured, medians of 10). Afterwards they are frozen (full collections skip
+    them) and the collector runs as usual. In a process that already has Numba (a test, a
+    notebook) this does nothing.
+    """
+    _openblas_single_thread()
+    if "numba" in sys.modules:
+        return
+    was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        _numba_without_scipy()
+    finally:
+        gc.freeze()
+        if was_enabled:
+            gc.enable()
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    _openblas_single_thread()
-    _numba_without_scipy()
+    _start_up()
     try:
         if argv and argv[0] in LIGHTNING_COMMANDS:
             from evgrasp.cli.train import run_lightning
