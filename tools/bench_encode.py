@@ -161,6 +161,27 @@ def bench_command(path: Path, n_events: int, repeat: int,
     return n_events / best_cpu, n_events / best_wall, peak
 
 
+def bench_api(path: Path, n_events: int, repeat: int, cpus: set[int]) -> float:
+    """`encode_file` in this process on ``cpus`` (its threads inherit them), so without the
+    command's start-up: events per wall-clock second (best of ``repeat``)."""
+    from evgrasp.encode.encode_file import encode_file
+
+    mine = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, cpus)
+    try:
+        with tempfile.TemporaryDirectory(dir=path.parent) as tmp:
+            out = Path(tmp) / "frames.h5"
+            encode_file(path, out, EncoderConfig(), labels=None, force=True)  # warm: page cache
+            best = float("inf")
+            for _ in range(repeat):
+                t0 = time.perf_counter()
+                encode_file(path, out, EncoderConfig(), labels=None, force=True)
+                best = min(best, time.perf_counter() - t0)
+    finally:
+        os.sched_setaffinity(0, mine)
+    return n_events / best
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--events", type=int, default=20_000_000)
@@ -194,6 +215,10 @@ def main() -> None:
             _, more_wall, _ = bench_command(path, n, args.repeat, more)
             row[f"`evgrasp encode` on {len(more)} cores, wall clock"] = more_wall
             row[f"the same on {len(more)} cores after start-up"] = n / (n / more_wall - start_up)
+            for cpus in ({min(os.sched_getaffinity(0))}, more):
+                label = f"{len(cpus)} core" + ("s" if len(cpus) > 1 else "")
+                row[f"`encode_file()` in-process on {label}, wall clock (no start-up)"] = \
+                    bench_api(path, n, args.repeat, cpus)
             half = Path(tmp) / "half.aedat4"
             write_recording(half, ev[: n // 2], ev.sensor_size, "bench")
             row["peak RSS full / half file (MiB)"] = f"{peak:.0f} / {bench_command(half, n // 2, 1)[2]:.0f}"
