@@ -161,7 +161,7 @@ def _segment_one_slot(t, x, y, i, w_end, ws0, t0, wm, late, t_last, v, count0, t
     window); returns (that event's index, watermark, late events, touched pixels)."""
     n_ev = t.shape[0]
     while i < n_ev:
-        ti = t[i]
+        ti = t[np.uint64(i)]  # unsigned: no negative-index wraparound per event
         if ti >= w_end:
             break
         i += 1
@@ -169,8 +169,8 @@ def _segment_one_slot(t, x, y, i, w_end, ws0, t0, wm, late, t_last, v, count0, t
             continue
         late += ti < wm
         wm = max(wm, ti)
-        xi = np.int64(x[i - 1])
-        yi = np.int64(y[i - 1])
+        xi = np.int64(x[np.uint64(i - 1)])
+        yi = np.int64(y[np.uint64(i - 1)])
         p = yi * width + xi
         pu = np.uint64(p)  # unsigned index: no negative-index wraparound per access
         tr = ti - t0
@@ -201,7 +201,7 @@ def _segment_slots(t, x, y, i, w_end, ws0, slot0, window, stride, t0, wm, late, 
     n_ev = t.shape[0]
     n_slots = count.shape[0]
     while i < n_ev:
-        ti = t[i]
+        ti = t[np.uint64(i)]  # unsigned: no negative-index wraparound per event
         if ti >= w_end:
             break
         i += 1
@@ -209,8 +209,8 @@ def _segment_slots(t, x, y, i, w_end, ws0, slot0, window, stride, t0, wm, late, 
             continue
         late += ti < wm
         wm = max(wm, ti)
-        xi = np.int64(x[i - 1])
-        yi = np.int64(y[i - 1])
+        xi = np.int64(x[np.uint64(i - 1)])
+        yi = np.int64(y[np.uint64(i - 1)])
         p = yi * width + xi
         pu = np.uint64(p)
         tr = ti - t0
@@ -226,11 +226,12 @@ def _segment_slots(t, x, y, i, w_end, ws0, slot0, window, stride, t0, wm, late, 
             if ws > ti:
                 break
             if ti < ws + window:
-                c = np.int64(count[s, pu])
-                nt = n_touched[s]
-                touched[s, nt] = p
-                n_touched[s] = nt + (c == 0)
-                count[s, pu] = _count_add(c, spike)
+                su = np.uint64(s)
+                c = np.int64(count[su, pu])
+                nt = n_touched[su]
+                touched[su, np.uint64(nt)] = p
+                n_touched[su] = nt + (c == 0)
+                count[su, pu] = _count_add(c, spike)
             ws += stride
             s += 1
             if s == n_slots:
