@@ -11,7 +11,7 @@ import onnx
 import pytest
 import torch
 from conftest import assert_clean_error, run_cli
-from test_infer_support import CLASSES, INPUT_SIZE, infer_inputs
+from test_infer_support import CLASSES, INPUT_SIZE, exported_onnx, infer_inputs
 
 from evgrasp.errors import EvgraspError
 from evgrasp.inference import Predictor
@@ -25,10 +25,8 @@ def infer_data(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def exported(infer_data):
-    out = infer_data["root"] / "model.onnx"
-    if not out.exists():
-        proc = run_cli("export", infer_data["ckpt"], out, check=True)
-        assert "max |ONNX - PyTorch|" in proc.stderr
+    out, stderr = exported_onnx(infer_data)
+    assert "max |ONNX - PyTorch|" in stderr
     return out
 
 

@@ -122,6 +122,20 @@ def infer_data(tmp_path_factory) -> dict[str, Path]:
     return infer_inputs(tmp_path_factory)
 
 
+_EXPORT_STDERR: dict[Path, str] = {}
+
+
+def exported_onnx(data: dict[str, Path]) -> tuple[Path, str]:
+    """``data``'s checkpoint exported once per session by the real ``evgrasp export`` to
+    ``root/model.onnx``: the file and the command's stderr (shared by the ONNX test modules)."""
+    from conftest import run_cli
+
+    out = data["root"] / "model.onnx"
+    if out not in _EXPORT_STDERR:
+        _EXPORT_STDERR[out] = run_cli("export", data["ckpt"], out, check=True).stderr
+    return out, _EXPORT_STDERR[out]
+
+
 def test_fixture_checkpoint_is_a_lightning_checkpoint(infer_data):
     ckpt = torch.load(infer_data["ckpt"], map_location="cpu", weights_only=True)
     assert ckpt["global_step"] == 3

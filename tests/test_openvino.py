@@ -10,7 +10,7 @@ import h5py
 import numpy as np
 import pytest
 from conftest import assert_clean_error, run_cli
-from test_infer_support import infer_inputs
+from test_infer_support import exported_onnx, infer_inputs
 
 from evgrasp.errors import EvgraspError
 from evgrasp.inference import Predictor
@@ -26,10 +26,7 @@ def infer_data(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def exported(infer_data):
-    out = infer_data["root"] / "model.onnx"
-    if not out.exists():
-        run_cli("export", infer_data["ckpt"], out, "--quiet", check=True)
-    return out
+    return exported_onnx(infer_data)[0]
 
 
 @pytest.fixture(scope="module")
