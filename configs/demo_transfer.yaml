@@ -8,7 +8,7 @@
 # less than a source-stage epoch (BENCHMARKS.md).
 trainer:
   max_epochs: 15
-  precision: bf16-mixed
+  precision: auto
   default_root_dir: runs/demo/transfer
   log_every_n_steps: 5
   logger:

@@ -6,7 +6,7 @@ trainer:
   max_epochs: 100
   accelerator: auto
   devices: 1
-  precision: 32-true
+  precision: auto          # bf16-mixed where the hardware computes bf16, else 32-true (or 16-mixed on older GPUs)
   default_root_dir: runs/egrasp
   logger:
     - class_path: pytorch_lightning.loggers.CSVLogger

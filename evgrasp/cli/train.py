@@ -52,6 +52,7 @@ def _build_cli_class():
     from evgrasp.data.dataset import merged_classes, open_metas
     from evgrasp.training import GraspModule
     from evgrasp.training.callbacks import GraspCheckpoint
+    from evgrasp.training.trainer import EvgraspTrainer
 
     class EvgraspCLI(LightningCLI):
         """The ``source`` stage: train/validate/test one model on frames files."""
@@ -63,6 +64,7 @@ def _build_cli_class():
             no_exit = {"exit_on_error": False}
             super().__init__(
                 GraspModule, GraspDataModule, args=args, seed_everything_default=0,
+                trainer_class=EvgraspTrainer,
                 parser_kwargs={**no_exit, **{s: dict(no_exit) for s in SUBCOMMANDS}},
                 save_config_kwargs={"overwrite": True},
                 trainer_defaults={"enable_progress_bar": stderr_is_terminal() and not quiet,
@@ -133,9 +135,11 @@ def _build_cli_class():
                 target = Path(sub.ckpt_path).with_suffix(".metrics.json")
             else:
                 target = Path(self.trainer.log_dir or ".") / "metrics.json"
+            dm = self.datamodule
             payload = {**{k: (None if math.isnan(v) else v) for k, v in metrics.items()},
-                       "checkpoint": sub.get("ckpt_path"), "frames": self.datamodule.frames,
-                       "n_test_frames": len(self.datamodule.splits["test"])}
+                       "checkpoint": sub.get("ckpt_path"), "frames": dm.frames,
+                       "n_test_frames": len(dm.splits[dm.test_on]),
+                       "split": dm.split, "test_on": dm.test_on, "protocol": dm.protocol}
             with atomic_output(target, force=True) as tmp:
                 tmp.write_text(json.dumps(payload, indent=2) + "\n")
             if not self.quiet:

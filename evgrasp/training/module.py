@@ -58,6 +58,9 @@ class GraspModule(pl.LightningModule):
     ``num_classes``, ``class_names``, ``in_channels``, ``sensor_size`` and ``encoder`` come from
     the frames file (the CLI links them from the data module). ``channels_last`` keeps the
     convolutions in NHWC memory layout (faster on some CPUs; see BENCHMARKS.md).
+    ``precision`` and ``precision_reason`` are a record, not a setting: at fit/test start they
+    are replaced by what the :class:`~evgrasp.training.trainer.EvgraspTrainer` resolved (e.g.
+    ``32-true``, "auto: ... has no bf16 units"), so the checkpoint says how it was trained.
     """
 
     def __init__(self, model: str = "csa_aincepnet", num_classes: int = 1,
@@ -65,7 +68,8 @@ class GraspModule(pl.LightningModule):
                  input_size: tuple[int, int] = (224, 224), sensor_size: tuple[int, int] = (346, 260),
                  encoder: dict[str, Any] | None = None, lambda_cls: float = 2.0,
                  lambda_box: float = 0.5, lr: float = 1e-3, channels_last: bool = False,
-                 jaccard_thresholds: list[float] | None = None):
+                 jaccard_thresholds: list[float] | None = None, precision: str | None = None,
+                 precision_reason: str | None = None):
         super().__init__()
         class_names = [str(c) for c in class_names] if class_names else [str(i) for i in range(num_classes)]
         if len(class_names) != int(num_classes):
@@ -76,7 +80,8 @@ class GraspModule(pl.LightningModule):
             "in_channels": int(in_channels), "input_size": [int(v) for v in input_size],
             "sensor_size": [int(v) for v in sensor_size], "encoder": dict(encoder or {}),
             "lambda_cls": float(lambda_cls), "lambda_box": float(lambda_box), "lr": float(lr),
-            "channels_last": bool(channels_last), "jaccard_thresholds": thresholds})
+            "channels_last": bool(channels_last), "jaccard_thresholds": thresholds,
+            "precision": precision, "precision_reason": precision_reason})
         self.net = build_model(model, int(num_classes), int(in_channels), self.hparams.input_size)
         self.tasks = self.net.tasks
         self.class_names = class_names
@@ -89,6 +94,12 @@ class GraspModule(pl.LightningModule):
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Float frames in [0, 1] (B, C, H, W) -> (logits (B, num_classes), box (B, 4) in [0, 1])."""
         return self.net(x.contiguous(memory_format=self.memory_format))
+
+    def setup(self, stage: str) -> None:
+        choice = getattr(self.trainer, "precision_choice", None)
+        if choice is not None and stage == "fit":
+            self.hparams["precision"] = choice.value
+            self.hparams["precision_reason"] = choice.reason
 
     def _step(self, batch: dict[str, torch.Tensor], split: str) -> torch.Tensor:
         logits, box = self(batch["image"])
@@ -124,6 +135,13 @@ class GraspModule(pl.LightningModule):
         values = self.split_metrics[f"{split}_metrics"].compute_and_reset()
         if values:
             self.log_dict({f"{split}/{k}": v for k, v in values.items()}, sync_dist=True)
+
+    def on_train_epoch_start(self) -> None:
+        # under DDP Lightning wraps the data module's sampler and sets the epoch of its wrapper
+        # only: the augmentation's seed needs it too (a no-op without augmentation)
+        datamodule = getattr(self.trainer, "datamodule", None)
+        if hasattr(datamodule, "set_epoch"):
+            datamodule.set_epoch(self.current_epoch)
 
     def on_train_epoch_end(self) -> None:
         self._log_epoch("train")

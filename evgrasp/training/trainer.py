@@ -1,0 +1,48 @@
+"""EvgraspTrainer: Lightning's Trainer with ``precision="auto"`` resolved from the hardware."""
+
+from __future__ import annotations
+
+import sys
+from typing import Any
+
+import pytorch_lightning as pl
+from pytorch_lightning.utilities import rank_zero_info, rank_zero_only
+
+from evgrasp.hardware import Choice, cpu_info, cuda_info, emulated_bf16, resolve_training_precision
+
+
+class EvgraspTrainer(pl.Trainer):
+    """A ``pl.Trainer`` whose ``precision`` may be ``"auto"`` (the default).
+
+    auto resolves at start-up to what the hardware runs natively (see
+    :func:`evgrasp.hardware.resolve_training_precision`): bf16-mixed on CUDA devices with bf16
+    and on CPUs with AMX-BF16 / AVX512-BF16, 16-mixed on older CUDA devices, 32-true otherwise.
+    The choice and its reason are printed once and kept in :attr:`precision_choice` (the
+    :class:`~evgrasp.training.GraspModule` stores them in its hyperparameters). Every other
+    argument is Lightning's.
+
+    Args:
+        precision: ``auto`` (bf16-mixed where the hardware computes bf16, 16-mixed on older
+            CUDA devices, else 32-true) or any of Lightning's values (32-true, bf16-mixed, ...).
+        accelerator: Lightning's (``auto``, ``cpu``, ``gpu``, ``cuda``, ...).
+    """
+
+    def __init__(self, *, precision: str | int | None = "auto", accelerator: str = "auto",
+                 **kwargs: Any) -> None:
+        accel = accelerator if isinstance(accelerator, str) else type(accelerator).__name__
+        choice = resolve_training_precision(precision, accel.lower(), cpu_info(), _cuda(accel))
+        if emulated_bf16(choice):  # it runs, several times slower than fp32
+            _warn(f"precision {choice.value}: {choice.reason}")
+        self.precision_choice: Choice = choice
+        super().__init__(precision=choice.value, accelerator=accelerator, **kwargs)
+        rank_zero_info(f"evgrasp: precision {choice.value} ({choice.reason})")
+
+
+def _cuda(accelerator: str):
+    """The CUDA device facts when the accelerator may be CUDA (no CUDA query for ``cpu``)."""
+    return None if accelerator.lower() == "cpu" else cuda_info()
+
+
+@rank_zero_only
+def _warn(message: str) -> None:
+    print(f"evgrasp: warning: {message}", file=sys.stderr, flush=True)
