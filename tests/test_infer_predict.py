@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import importlib.util
 import shutil
 
 import cv2
@@ -14,6 +15,7 @@ from conftest import assert_clean_error, run_cli, shared_file
 from test_infer_support import CLASSES, INPUT_SIZE, infer_inputs, write_labels_csv
 
 from evgrasp.errors import EvgraspError
+from evgrasp.hardware import cpu_info, resolve_inference
 from evgrasp.inference import InferenceWarning, Predictor, preprocess
 from evgrasp.inference.predictor import box_iou
 from evgrasp.inference.render import FrameSink, draw
@@ -95,6 +97,11 @@ def test_cli_predict_frames_file(infer_data, tmp_path):
     out = tmp_path / "preds.csv"
     proc = run_cli("predict", infer_data["ckpt"], infer_data["frames"], "--out", out, check=True)
     assert "26 windows predicted; 25 labelled: accuracy" in proc.stderr
+    # runtime and precision default to auto, and the choice is printed with its reason
+    rt, prec = resolve_inference("auto", "auto", False, cpu_info(),
+                                 importlib.util.find_spec("openvino") is not None)
+    assert (f"evgrasp: runtime {rt.value} ({rt.reason}), precision {prec.value} ({prec.reason})"
+            in proc.stderr), proc.stderr
     rows = _rows(out)
     assert list(rows[0]) == ["t_start_us", "t_end_us", "class", "prob", "x_min", "y_min",
                              "x_max", "y_max", "true_class", "iou"]

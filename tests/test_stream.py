@@ -48,7 +48,9 @@ def test_fast_replay_predicts_every_window_like_predict(infer_data):
     rows, summary = lines[:-1], lines[-1]["summary"]
     assert summary["windows"] == summary["predicted"] == len(rows) == 26
     assert summary["dropped"] == 0 and summary["latency_ms"]["p50"] > 0
-    preds = Predictor.from_checkpoint(infer_data["ckpt"]).predict_events(
+    # the command's default, runtime and precision auto, is what runs here too
+    preds = Predictor.from_checkpoint(infer_data["ckpt"], runtime="auto",
+                                      precision="auto").predict_events(
         read_events(infer_data["recording"]))
     assert [r["t_end_us"] for r in rows] == preds.t_end_us.tolist()
     assert [r["class"] for r in rows] == [preds.class_name(i) for i in range(len(preds))]

@@ -84,11 +84,15 @@ def _positive(text: str) -> int:
 def _model_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resize-sensor", action="store_true",
                         help="accept a sensor other than the model's training sensor (resized)")
-    parser.add_argument("--runtime", choices=("torch", "onnxruntime", "openvino"),
-                        help="what runs MODEL (default: torch for .ckpt, onnxruntime for .onnx; "
-                             "openvino runs either, needs evgrasp[openvino])")
-    parser.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
-                        help="fp32 or bf16 for torch and openvino (default fp32)")
+    parser.add_argument("--runtime", choices=("auto", "torch", "onnxruntime", "openvino"),
+                        default="auto",
+                        help="what runs MODEL: torch (.ckpt), onnxruntime (.onnx), openvino "
+                             "(either, needs evgrasp[openvino]); default auto: the fastest on "
+                             "this CPU (openvino on CPUs with bf16 units, else onnxruntime for "
+                             ".onnx and torch for .ckpt)")
+    parser.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
+                        help="fp32 or bf16 for torch and openvino; default auto: bf16 where the "
+                             "CPU has bf16 units (AMX / AVX512-BF16), else fp32")
     parser.add_argument("--threads", type=_positive, metavar="N",
                         help="inference threads (default: all usable cores)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar, summary or warnings")
@@ -118,6 +122,13 @@ def _load(args: argparse.Namespace):
                                      resize_sensor=args.resize_sensor, runtime=args.runtime)
 
 
+def _say_choice(args: argparse.Namespace, predictor) -> None:
+    """The runtime and precision in use, and why (once the input has opened: bad input stays
+    one line)."""
+    if not args.quiet:
+        print(f"evgrasp: {predictor.choice}", file=sys.stderr)
+
+
 def _fmt(value: object) -> object:
     if isinstance(value, float):
         return "" if math.isnan(value) else f"{value:.6g}"
@@ -136,6 +147,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
     with _warnings_as_lines(args.quiet):
         predictor = _load(args)
         info, batches = open_input(predictor, args.input, args.labels, args.batch_size)
+        _say_choice(args, predictor)
         columns = ["t_start_us", "t_end_us", "class", "prob", "x_min", "y_min", "x_max", "y_max"]
         if info.has_labels:
             columns += ["true_class", "iou"]
@@ -223,6 +235,7 @@ def cmd_stream(args: argparse.Namespace) -> int:
         warm_up(predictor, cfg, predictor.spec.sensor_size)  # before a live stream is opened
         source = open_source(args.source, args.as_fast_as_possible, args.speed,
                              math.gcd(cfg.window_us, cfg.stride_us))
+        _say_choice(args, predictor)
 
         def show(row: dict) -> None:
             if args.json:

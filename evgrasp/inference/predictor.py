@@ -148,6 +148,7 @@ class Predictor:
     def __init__(self, spec: ModelSpec, backend, source: str = "", resize_sensor: bool = False):
         self.spec, self.backend, self.source = spec, backend, source
         self.resize_sensor = resize_sensor
+        self.choice = ""  # the runtime and precision, and why (set by from_checkpoint)
 
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike, precision: str = "fp32",
@@ -158,11 +159,30 @@ class Predictor:
         ``runtime``: ``"torch"`` (the default for a ``.ckpt``), ``"onnxruntime"`` (the default for
         a ``.onnx``; exported models only) or ``"openvino"`` (either; a checkpoint's network is
         converted in memory). ``precision`` is fp32 or bf16 for PyTorch and OpenVINO; ONNX
-        Runtime runs fp32 only.
+        Runtime runs fp32 only. ``"auto"`` for either picks the fastest this CPU has
+        (:func:`evgrasp.hardware.resolve_inference`); :attr:`choice` says what was picked and why.
         """
         path = Path(path)
         is_onnx = path.suffix.lower() == ".onnx"
+        choice = None
+        if "auto" in (runtime, precision):
+            import importlib.util
+
+            from evgrasp.hardware import cpu_info, resolve_inference
+
+            have_openvino = importlib.util.find_spec("openvino") is not None
+            rt, prec = resolve_inference(runtime, precision, is_onnx, cpu_info(), have_openvino)
+            runtime, precision = rt.value, prec.value
+            choice = f"runtime {runtime} ({rt.reason}), precision {precision} ({prec.reason})"
         runtime = runtime or ("onnxruntime" if is_onnx else "torch")
+        predictor = cls._load(path, is_onnx, runtime, precision, channels_last, threads,
+                              resize_sensor)
+        predictor.choice = choice or f"runtime {runtime}, precision {precision}"
+        return predictor
+
+    @classmethod
+    def _load(cls, path: Path, is_onnx: bool, runtime: str, precision: str, channels_last: bool,
+              threads: int | None, resize_sensor: bool) -> Predictor:
         if runtime not in RUNTIMES:
             raise EvgraspError(f"runtime must be one of {', '.join(RUNTIMES)}, not {runtime!r}")
         if is_onnx and runtime == "torch":
