@@ -65,7 +65,10 @@ def test_image_split_is_seeded_and_disjoint(toy):
 
 
 @pytest.mark.parametrize("split", ["recording", "object"])
-def test_group_splits_keep_groups_whole(toy, split):
+def test_group_splits_keep_groups_whole(toy, tmp_path, split):
+    if split == "recording":  # one class per recording, three recordings per class
+        toy = tmp_path / "takes.h5"
+        write_toy_frames(toy, n_frames=36, n_recordings=9, class_per_recording=True)
     dm = GraspDataModule([str(toy)], split=split, val_fraction=0.2, test_fraction=0.2, num_workers=0)
     key = dm.labels.group if split == "recording" else dm.labels.class_id
     sets = {k: set(key[v].tolist()) for k, v in dm.splits.items()}
@@ -74,30 +77,61 @@ def test_group_splits_keep_groups_whole(toy, split):
     assert not (sets["val"] & sets["test"])
 
 
+def _recording_classes(dm, split):
+    idx = dm.splits[split]
+    return dict(zip(dm.labels.group[idx].tolist(), dm.labels.class_id[idx].tolist(), strict=True))
+
+
+@pytest.mark.parametrize(("per_class", "val", "test"), [(3, 0.15, 0.15), (5, 0.2, 0.2), (8, 0.1, 0.3),
+                                                        (4, 0.0, 0.25)])
+def test_recording_split_is_stratified_and_seeded(tmp_path, per_class, val, test):
+    path = tmp_path / "takes.h5"
+    classes = ("cup", "pen", "box", "mug")
+    write_toy_frames(path, n_frames=len(classes) * per_class * 4, classes=classes, n_unlabelled=0,
+                     n_recordings=len(classes) * per_class, class_per_recording=True)
+    kw = {"split": "recording", "val_fraction": val, "test_fraction": test, "num_workers": 0}
+    dm = GraspDataModule([str(path)], seed=0, **kw)
+    recs = {s: _recording_classes(dm, s) for s in ("train", "val", "test")}
+    for s in ("train", "val", "test"):
+        if s == "val" and val == 0:
+            assert not recs[s]
+            continue
+        assert sorted(set(recs[s].values())) == [0, 1, 2, 3], (s, recs[s])  # every class
+    assert not (recs["train"].keys() & recs["val"].keys())
+    assert not (recs["train"].keys() & recs["test"].keys())
+    assert not (recs["val"].keys() & recs["test"].keys())
+    assert sum(len(v) for v in dm.splits.values()) == len(dm.labels)  # every frame, once
+    n_test = sum(1 for c in recs["test"].values() if c == 0)
+    assert n_test == max(1, round(test * per_class))
+    same = GraspDataModule([str(path)], seed=0, **kw).splits
+    assert all(np.array_equal(dm.splits[k], same[k]) for k in same)
+    others = [GraspDataModule([str(path)], seed=s, **kw).splits for s in (1, 2, 3)]
+    assert any(not np.array_equal(dm.splits["test"], o["test"]) for o in others)
+
+
+def test_recording_split_names_the_class_with_too_few_recordings(tmp_path):
+    path = tmp_path / "few.h5"
+    # 8 recordings: cup, pen, box, cup, pen, box, cup, pen: box has two, a train/val/test split
+    # needs three
+    write_toy_frames(path, n_frames=32, classes=("cup", "pen", "box"), n_unlabelled=0,
+                     n_recordings=8, class_per_recording=True)
+    with pytest.raises(EvgraspError, match=r"class 'box' has 2 recording\(s\).*at least 3"):
+        GraspDataModule([str(path)], split="recording", num_workers=0)
+    GraspDataModule([str(path)], split="recording", val_fraction=0, num_workers=0)  # train/test
+    write_toy_frames(path, n_frames=16, classes=("cup", "pen", "box"), n_unlabelled=0,
+                     n_recordings=4, class_per_recording=True)
+    with pytest.raises(EvgraspError, match=r"class 'pen' has 1 .*train/test split needs at least 2"):
+        GraspDataModule([str(path)], split="recording", val_fraction=0, num_workers=0)
+
+
 def test_split_errors():
     from evgrasp.data.dataset import FrameLabels
 
     labels = FrameLabels(*(np.zeros(3, np.int64),) * 3, np.zeros((3, 1, 4), np.float32), np.zeros(3, np.int64))
-    with pytest.raises(EvgraspError, match="too few"):
+    with pytest.raises(EvgraspError, match="has 1 recording"):
         split_indices(labels, "recording", 0.2, 0.2, 0)
     with pytest.raises(EvgraspError, match="fraction"):
         split_indices(labels, "image", 0.6, 0.6, 0)
-
-
-def test_augmentation_keeps_box_on_the_object(tmp_path):
-    path = tmp_path / "aug.h5"
-    write_toy_frames(path, n_frames=6, sensor_size=(64, 48), seed=2)
-    dm = GraspDataModule([str(path)], input_size=(48, 64), split="all", augment=True, flip_p=0.5,
-                         max_shift=0.1, num_workers=0)
-    ds = dm.dataset("train")
-    assert ds.augment and not dm.dataset("val").augment
-    for _ in range(10):
-        for i in range(len(ds)):
-            item = ds[i]
-            x0, y0, x1, y1 = (item["boxes"][0] * torch.tensor([64, 48, 64, 48])).round().int().tolist()
-            lit = item["image"][1] > 0  # channel 1 is 200 on the whole object
-            ys, xs = torch.nonzero(lit, as_tuple=True)
-            assert (xs.min().item(), ys.min().item(), xs.max().item() + 1, ys.max().item() + 1) == (x0, y0, x1, y1)
 
 
 def test_hdf5_is_opened_lazily_per_process(toy):
@@ -175,3 +209,36 @@ def test_cache_default_follows_the_size_of_the_frames(toy, monkeypatch):
     assert not big.use_cache and big.dataset("train").images is None
     monkeypatch.setattr(dmod, "CACHE_AUTO_BYTES", need)
     assert GraspDataModule([str(toy)], input_size=(24, 32), num_workers=0).use_cache
+
+
+def test_holdout_gives_the_image_wise_figure_of_a_recording_split(tmp_path):
+    path = tmp_path / "takes.h5"
+    write_toy_frames(path, n_frames=120, classes=("cup", "pen", "box"), n_unlabelled=0,
+                     n_recordings=12, class_per_recording=True)
+    kw = {"split": "recording", "holdout_fraction": 0.2, "num_workers": 0, "batch_size": 64}
+    dm = GraspDataModule([str(path)], **kw)
+    plain = GraspDataModule([str(path)], split="recording", num_workers=0)
+    train, held = dm.splits["train"], dm.splits["holdout"]
+    assert not set(train.tolist()) & set(held.tolist())
+    # taken out of the training recordings only, a fifth of each
+    assert sorted(np.concatenate([train, held]).tolist()) == plain.splits["train"].tolist()
+    for g in np.unique(dm.labels.group[plain.splits["train"]]):
+        n = int((dm.labels.group[plain.splits["train"]] == g).sum())
+        assert int((dm.labels.group[held] == g).sum()) == round(0.2 * n)
+    assert np.array_equal(dm.splits["test"], plain.splits["test"])
+    assert np.array_equal(held, GraspDataModule([str(path)], **kw).splits["holdout"])
+    assert "recording-wise" in dm.protocol
+    on_holdout = GraspDataModule([str(path)], test_on="holdout", **kw)
+    assert len(next(iter(on_holdout.test_dataloader()))["image"]) == len(held)
+    assert "image-wise" in on_holdout.protocol
+
+
+@pytest.mark.parametrize(("kw", "message"), [
+    ({"holdout_fraction": 1.0}, "holdout_fraction"),
+    ({"holdout_fraction": -0.1}, "holdout_fraction"),
+    ({"test_on": "holdout"}, "needs a holdout_fraction"),
+    ({"test_on": "train"}, "test_on"),
+])
+def test_holdout_options_are_checked(toy, kw, message):
+    with pytest.raises(EvgraspError, match=message):
+        GraspDataModule([str(toy)], num_workers=0, **kw)

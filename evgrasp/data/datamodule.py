@@ -12,27 +12,41 @@ from torch.utils.data import DataLoader
 from evgrasp.data.dataset import (
     FrameLabels,
     FramesDataset,
+    SeededEpochSampler,
     encoder_attrs,
     load_images,
     load_labels,
     merged_classes,
     open_metas,
 )
+from evgrasp.data.transforms import Transform
 from evgrasp.errors import EvgraspError
 
 Split = Literal["image", "recording", "object", "all"]
+TestOn = Literal["test", "holdout"]
+#: what the test figures of each split measure (written beside them in the metrics file)
+PROTOCOLS = {
+    "image": "image-wise: random frames, neighbours of training frames (the paper's protocol)",
+    "recording": "recording-wise: whole recordings never seen in training",
+    "object": "object-wise: classes never seen in training",
+    "all": "every labelled frame of the given files",
+    "holdout": "image-wise: random frames held out of the training recordings (the paper's "
+               "protocol)",
+}
 #: ``cache=None`` keeps the resized frames in memory up to this size (all splits together)
 CACHE_AUTO_BYTES = 1 << 30
 
 
 def split_indices(labels: FrameLabels, split: str, val_fraction: float, test_fraction: float,
-                  seed: int) -> dict[str, np.ndarray]:
+                  seed: int, class_names: Sequence[str] | None = None) -> dict[str, np.ndarray]:
     """Indices of the train/val/test frames.
 
-    ``image``: a seeded random permutation of all frames. ``recording``/``object``: whole
-    recordings / whole classes go to one split (groups shuffled with the seed, then test and val
-    filled until they hold at least their fraction of the frames). ``all``: every frame in every
-    split (to validate or test on a separate file).
+    ``image``: a seeded random permutation of all frames (the paper's protocol: test frames are
+    neighbours of training frames). ``recording``: whole recordings, stratified by class (see
+    :func:`recording_split`). ``object``: whole classes go to one split (classes shuffled with
+    the seed, then test and val filled until they hold at least their fraction of the frames;
+    the test classes are unseen in training). ``all``: every frame in every split (to validate
+    or test on a separate file).
     """
     n = len(labels)
     if not (0 <= val_fraction < 1 and 0 <= test_fraction < 1 and val_fraction + test_fraction < 1):
@@ -51,9 +65,11 @@ def split_indices(labels: FrameLabels, split: str, val_fraction: float, test_fra
             raise EvgraspError(f"{n} labelled frames are too few for a {split}-wise split")
         return {"test": np.sort(perm[:n_test]), "val": np.sort(perm[n_test:n_test + n_val]),
                 "train": np.sort(perm[n_test + n_val:])}
-    if split not in ("recording", "object"):
+    if split == "recording":
+        return recording_split(labels, val_fraction, test_fraction, seed, class_names)
+    if split != "object":
         raise EvgraspError(f"unknown split {split!r} (image, recording, object or all)")
-    key = labels.group if split == "recording" else labels.class_id
+    key = labels.class_id
     groups = rng.permutation(np.unique(key))
     sizes = {g: int((key == g).sum()) for g in groups}
     out: dict[str, list] = {"test": [], "val": [], "train": []}
@@ -68,6 +84,63 @@ def split_indices(labels: FrameLabels, split: str, val_fraction: float, test_fra
     return {s: np.flatnonzero(np.isin(key, out[s])) for s in out}
 
 
+def recording_split(labels: FrameLabels, val_fraction: float, test_fraction: float, seed: int,
+                    class_names: Sequence[str] | None = None) -> dict[str, np.ndarray]:
+    """Whole recordings to train/val/test, stratified by class and seeded.
+
+    A recording's class is the class of most of its labelled frames. The recordings of every
+    class are shuffled (one generator seeded with ``seed``, classes in id order) and dealt out:
+    ``round(test_fraction x n)`` to test and ``round(val_fraction x n)`` to val, at least one each
+    when the fraction is above 0, and at least one to train. So every class has recordings in
+    every split, no recording is in two, and the test frames come from recordings the model
+    never saw (the figure a user meets on a new recording day). A class with fewer recordings
+    than that needs is an :class:`EvgraspError` naming it.
+    """
+    rng = np.random.default_rng(seed)
+    groups, inverse = np.unique(labels.group, return_inverse=True)
+    # majority class of each recording
+    counts = np.zeros((len(groups), int(labels.class_id.max(initial=0)) + 1), np.int64)
+    np.add.at(counts, (inverse, labels.class_id), 1)
+    group_class = counts.argmax(axis=1)
+    need = 1 + int(val_fraction > 0) + int(test_fraction > 0)
+    chosen: dict[str, list[int]] = {"train": [], "val": [], "test": []}
+    for c in np.unique(group_class):
+        members = rng.permutation(np.flatnonzero(group_class == c))
+        n = len(members)
+        if n < need:
+            name = class_names[c] if class_names is not None and c < len(class_names) else str(c)
+            parts = "/".join(s for s, f in (("train", 1), ("val", val_fraction),
+                                            ("test", test_fraction)) if f > 0)
+            raise EvgraspError(f"class {name!r} has {n} recording(s); a recording-wise {parts} "
+                               f"split needs at least {need} per class")
+        n_test = max(int(round(test_fraction * n)), 1) if test_fraction > 0 else 0
+        n_val = max(int(round(val_fraction * n)), 1) if val_fraction > 0 else 0
+        while n_test + n_val > n - 1:  # keep a training recording: take from the larger one
+            if n_val >= n_test and n_val > int(val_fraction > 0):
+                n_val -= 1
+            else:
+                n_test -= 1
+        chosen["test"] += members[:n_test].tolist()
+        chosen["val"] += members[n_test:n_test + n_val].tolist()
+        chosen["train"] += members[n_test + n_val:].tolist()
+    return {s: np.flatnonzero(np.isin(inverse, chosen[s])) for s in ("train", "val", "test")}
+
+
+def holdout_split(train: np.ndarray, group: np.ndarray, fraction: float,
+                  seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """(train, holdout): ``fraction`` of the frames of every training recording, drawn at random
+    (seeded), held out of training. Tested on, they give the image-wise figure of a model
+    trained on a recording-wise split: one training run, both protocols."""
+    rng = np.random.default_rng([seed, 1])
+    held = []
+    for g in np.unique(group[train]):
+        members = train[group[train] == g]
+        k = int(round(fraction * len(members)))
+        held.append(rng.choice(members, size=k, replace=False))
+    holdout = np.sort(np.concatenate(held)) if held else np.zeros(0, np.int64)
+    return np.setdiff1d(train, holdout), holdout
+
+
 class GraspDataModule(pl.LightningDataModule):
     """Train/val/test loaders over the labelled frames of ``frames`` (one or more files).
 
@@ -80,12 +153,19 @@ class GraspDataModule(pl.LightningDataModule):
     decompression or resize per item, so ``num_workers=0`` is enough and the cores stay with
     training. ``cache=None`` (the default) caches when all labelled frames take at most
     :data:`CACHE_AUTO_BYTES` at the input size, and reads HDF5 per item otherwise.
+
+    ``holdout_fraction`` holds that share of every training recording's frames out of training
+    (split ``holdout``); ``test_on="holdout"`` tests on them instead of the test split. With
+    ``split="recording"`` one training run then gives both protocols: the test split's figures
+    (recordings never seen) and the holdout's (the paper's image-wise protocol).
     """
 
     def __init__(self, frames: list[str] | str, input_size: tuple[int, int] = (224, 224),
                  split: Split = "image", val_fraction: float = 0.15, test_fraction: float = 0.15,
                  seed: int = 0, batch_size: int = 16, num_workers: int = 2, augment: bool = False,
-                 flip_p: float = 0.5, max_shift: float = 0.1, cache: bool | None = None):
+                 flip_p: float = 0.5, max_shift: float = 0.1, cache: bool | None = None,
+                 holdout_fraction: float = 0.0, test_on: TestOn = "test",
+                 transform: Transform | None = None):
         super().__init__()
         self.frames = [str(p) for p in ([frames] if isinstance(frames, str) else frames)]
         self.input_size = (int(input_size[0]), int(input_size[1]))
@@ -93,6 +173,8 @@ class GraspDataModule(pl.LightningDataModule):
         self.val_fraction, self.test_fraction = float(val_fraction), float(test_fraction)
         self.batch_size, self.num_workers = int(batch_size), int(num_workers)
         self.augment, self.flip_p, self.max_shift = bool(augment), float(flip_p), float(max_shift)
+        self.transform = transform
+        self._sampler: SeededEpochSampler | None = None
         self.metas = open_metas(self.frames)
         self.class_names: list[str] = merged_classes(self.metas)
         self.num_classes = len(self.class_names)
@@ -101,7 +183,18 @@ class GraspDataModule(pl.LightningDataModule):
         self.sensor_size = [int(v) for v in self.metas[0].sensor_size]
         self.encoder: dict[str, Any] = encoder_attrs(self.metas[0])
         self.labels = load_labels(self.metas, self.class_names)
-        self.splits = split_indices(self.labels, split, self.val_fraction, self.test_fraction, self.seed)
+        self.splits = split_indices(self.labels, split, self.val_fraction, self.test_fraction,
+                                    self.seed, self.class_names)
+        if not 0 <= holdout_fraction < 1:
+            raise EvgraspError(f"holdout_fraction must be in [0, 1), not {holdout_fraction}")
+        if test_on not in ("test", "holdout"):
+            raise EvgraspError(f"test_on must be test or holdout, not {test_on!r}")
+        if test_on == "holdout" and not holdout_fraction > 0:
+            raise EvgraspError("test_on holdout needs a holdout_fraction above 0")
+        self.holdout_fraction, self.test_on = float(holdout_fraction), test_on
+        if holdout_fraction > 0:
+            self.splits["train"], self.splits["holdout"] = holdout_split(
+                self.splits["train"], self.labels.group, holdout_fraction, self.seed)
         self.cache = cache
         self.datasets: dict[str, FramesDataset] = {}
         self._images: dict[tuple[str, tuple[int, int]], Any] = {}
@@ -116,10 +209,12 @@ class GraspDataModule(pl.LightningDataModule):
                 if key not in self._images:
                     self._images[key] = load_images(self.frames, labels, self.input_size)
                 images = self._images[key]
+            train = name == "train"
             self.datasets[name] = FramesDataset(
                 self.frames, labels, self.input_size,
-                augment=self.augment and name == "train", flip_p=self.flip_p,
-                max_shift=self.max_shift, seed=self.seed, images=images)
+                augment=self.augment and train, flip_p=self.flip_p, max_shift=self.max_shift,
+                seed=self.seed, images=images, transform=self.transform if train else None,
+                channels=self.channels, sensor_size=self.sensor_size)
         return self.datasets[name]
 
     @property
@@ -137,8 +232,19 @@ class GraspDataModule(pl.LightningDataModule):
         ds = self.dataset(name)
         if len(ds) == 0:
             raise EvgraspError(f"the {name} split is empty (check --data.split and the fractions)")
-        return DataLoader(ds, batch_size=self.batch_size, shuffle=shuffle, num_workers=self.num_workers,
-                          persistent_workers=self.num_workers > 0, drop_last=False)
+        sampler = None
+        if shuffle and ds.augment:  # (epoch, index) keys: the same augmentation in any worker
+            if self._sampler is None or len(self._sampler) != len(ds):
+                self._sampler = SeededEpochSampler(len(ds), self.seed)
+            sampler, shuffle = self._sampler, False
+        return DataLoader(ds, batch_size=self.batch_size, shuffle=shuffle, sampler=sampler,
+                          num_workers=self.num_workers, persistent_workers=self.num_workers > 0,
+                          drop_last=False)
+
+    def set_epoch(self, epoch: int) -> None:
+        """Tell the augmenting train sampler the epoch (see :class:`SeededEpochSampler`)."""
+        if self._sampler is not None:
+            self._sampler.set_epoch(epoch)
 
     def train_dataloader(self) -> DataLoader:
         return self._loader("train", shuffle=True)
@@ -147,10 +253,15 @@ class GraspDataModule(pl.LightningDataModule):
         return self._loader("val", shuffle=False)
 
     def test_dataloader(self) -> DataLoader:
-        return self._loader("test", shuffle=False)
+        return self._loader(self.test_on, shuffle=False)
 
     def predict_dataloader(self) -> DataLoader:
-        return self._loader("test", shuffle=False)
+        return self._loader(self.test_on, shuffle=False)
+
+    @property
+    def protocol(self) -> str:
+        """What the test loader's figures measure (see :data:`PROTOCOLS`)."""
+        return PROTOCOLS["holdout" if self.test_on == "holdout" else self.split]
 
     def split_sizes(self) -> dict[str, int]:
         return {k: len(v) for k, v in self.splits.items()}

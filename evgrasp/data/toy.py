@@ -35,8 +35,9 @@ def toy_frame(class_id: int, box: Sequence[int], size: tuple[int, int]) -> np.nd
 def write_toy_frames(path: str | os.PathLike, n_frames: int = 48, classes: Sequence[str] = ("a", "b", "c"),
                      sensor_size: tuple[int, int] = (64, 48), n_unlabelled: int = 2,
                      multi_grasp: bool = False, n_recordings: int = 1, seed: int = 0,
-                     force: bool = True) -> None:
-    """Write a frames file of ``n_frames`` labelled frames (+ ``n_unlabelled``), classes cycling."""
+                     force: bool = True, class_per_recording: bool = False) -> None:
+    """Write a frames file of ``n_frames`` labelled frames (+ ``n_unlabelled``), classes cycling
+    frame by frame, or (``class_per_recording``) recording by recording, as real takes are."""
     rng = np.random.default_rng(seed)
     w, h = sensor_size
     with atomic_output(path, force=force) as tmp:
@@ -45,7 +46,8 @@ def write_toy_frames(path: str | os.PathLike, n_frames: int = 48, classes: Seque
             recs = [fw.add_source(f"toy_{r}.aedat4") for r in range(n_recordings)]
             for i in range(n_frames + n_unlabelled):
                 labelled = i < n_frames
-                k = i % len(classes)
+                rec = i * n_recordings // (n_frames + n_unlabelled)
+                k = rec % len(classes) if class_per_recording else i % len(classes)
                 bw, bh = int(rng.integers(w // 4, w // 2)), int(rng.integers(h // 4, h // 2))
                 x0, y0 = int(rng.integers(0, w - bw)), int(rng.integers(0, h - bh))
                 frame = toy_frame(k, (x0, y0, x0 + bw, y0 + bh), sensor_size)
@@ -58,4 +60,4 @@ def write_toy_frames(path: str | os.PathLike, n_frames: int = 48, classes: Seque
                 t = np.array([i * 20_000], np.int64)
                 fw.append(frame[None], t, t + 20_000, [classes[k] if labelled else None],
                           [np.stack(rects) if labelled else np.zeros((0, 4, 2), np.float32)],
-                          recording=recs[i * n_recordings // (n_frames + n_unlabelled)])
+                          recording=recs[rec])
