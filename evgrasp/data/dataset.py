@@ -16,8 +16,9 @@ from typing import Any
 import h5py
 import numpy as np
 import torch
-from torch.utils.data import Dataset
+from torch.utils.data import Dataset, Sampler
 
+from evgrasp.data.transforms import Frame, Transform, boxes_of, default_augmentation
 from evgrasp.errors import EvgraspError, FormatError
 from evgrasp.framesfile import FramesMeta, read_meta
 from evgrasp.labels import rect_to_bbox
@@ -51,7 +52,10 @@ class FrameLabels:
 
     ``file`` and ``frame`` (n,) locate each frame; ``class_id`` (n,) in the merged class list;
     ``boxes`` (n, K, 4) float32 boxes normalised to [0, 1] by the sensor size, NaN-padded;
-    ``group`` (n,) the recording (file, recording index) each frame came from.
+    ``group`` (n,) the recording (file, recording index) each frame came from; ``rects``
+    (n, K, 4, 2) the grasp rectangles behind the boxes, corners normalised the same way (a frame
+    labelled by ``labels/bbox`` alone has that box's corners), so that augmentations can move
+    them and recompute the boxes.
     """
 
     file: np.ndarray
@@ -59,13 +63,14 @@ class FrameLabels:
     class_id: np.ndarray
     boxes: np.ndarray
     group: np.ndarray
+    rects: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.frame)
 
     def subset(self, idx: np.ndarray) -> FrameLabels:
         return FrameLabels(self.file[idx], self.frame[idx], self.class_id[idx], self.boxes[idx],
-                           self.group[idx])
+                           self.group[idx], None if self.rects is None else self.rects[idx])
 
 
 def load_labels(metas: Sequence[FramesMeta], classes: Sequence[str]) -> FrameLabels:
@@ -76,7 +81,7 @@ def load_labels(metas: Sequence[FramesMeta], classes: Sequence[str]) -> FrameLab
     ``labels/bbox`` and keeps no box at all if that is NaN too.
     """
     index = {c: i for i, c in enumerate(classes)}
-    parts, per_frame_boxes = [], []
+    parts, per_frame_boxes, per_frame_rects = [], [], []
     n_groups = 0
     for fi, meta in enumerate(metas):
         remap = np.array([index[c] for c in meta.classes] or [0], np.int64)
@@ -91,11 +96,17 @@ def load_labels(metas: Sequence[FramesMeta], classes: Sequence[str]) -> FrameLab
         if len(offsets) and (offsets[-1] > len(grasps) or np.any(np.diff(offsets) < 0)):
             raise FormatError(meta.path, "labels/grasp_offsets does not index labels/grasps")
         keep = np.flatnonzero(ids >= 0)
+        corner_scale = scale[:2]
         for i in keep:
             rects = grasps[offsets[i]:offsets[i + 1]]
-            boxes = rect_to_bbox(rects) if len(rects) else bbox[i:i + 1]
-            boxes = boxes[~np.isnan(boxes).any(axis=1)] / scale
-            per_frame_boxes.append(boxes.astype(np.float32))
+            if not len(rects):  # the box alone: its corners, p1 -> p2 along x
+                b = bbox[i]
+                rects = np.array([[[b[0], b[1]], [b[2], b[1]], [b[2], b[3]], [b[0], b[3]]]],
+                                 np.float32)
+            boxes = rect_to_bbox(rects)
+            ok = ~np.isnan(boxes).any(axis=1)
+            per_frame_boxes.append((boxes[ok] / scale).astype(np.float32))
+            per_frame_rects.append((rects[ok] / corner_scale).astype(np.float32))
         parts.append((np.full(len(keep), fi), keep, remap[ids[keep]], rec[keep] + n_groups))
         n_groups += int(rec.max(initial=0)) + 1
     if not per_frame_boxes:
@@ -103,11 +114,12 @@ def load_labels(metas: Sequence[FramesMeta], classes: Sequence[str]) -> FrameLab
         raise EvgraspError(f"{names}: no labelled frames (train on a file with labels)")
     k = max(1, max(len(b) for b in per_frame_boxes))
     boxes = np.full((len(per_frame_boxes), k, 4), np.nan, np.float32)
-    for i, b in enumerate(per_frame_boxes):
-        boxes[i, :len(b)] = b
+    rects = np.full((len(per_frame_boxes), k, 4, 2), np.nan, np.float32)
+    for i, (b, r) in enumerate(zip(per_frame_boxes, per_frame_rects, strict=True)):
+        boxes[i, :len(b)], rects[i, :len(r)] = b, r
     cat = [np.concatenate(a) for a in zip(*parts, strict=True)]
     return FrameLabels(cat[0].astype(np.int64), cat[1].astype(np.int64), cat[2].astype(np.int64),
-                       boxes, cat[3].astype(np.int64))
+                       boxes, cat[3].astype(np.int64), rects)
 
 
 class FramesDataset(Dataset):
@@ -115,24 +127,41 @@ class FramesDataset(Dataset):
 
     Item: ``{"image": (C, H, W) float32, "class_id": int64, "boxes": (K, 4) float32 normalised,
     NaN-padded, "n_boxes": int64}``; a fixed K for the whole dataset lets the default collate
-    batch them. With ``augment`` a random horizontal flip (probability ``flip_p``) and a shift of
-    up to ``max_shift`` of the size (zero fill) are applied to image and boxes alike.
+    batch them.
+
+    ``transform`` (see :mod:`evgrasp.data.transforms`) augments image and grasp rectangles
+    together, and the boxes are recomputed from the moved rectangles. Its randomness comes from
+    one generator per item seeded with ``(seed, epoch, index)``: indexed by ``(epoch, i)`` (what
+    :class:`SeededEpochSampler` yields), an item is augmented the same way in every DataLoader
+    worker, DDP rank and run; a plain index ``i`` means epoch 0. ``augment=True`` without a
+    transform applies :func:`~evgrasp.data.transforms.default_augmentation` (with ``flip_p`` and
+    ``max_shift`` as its flip probability and translation).
 
     ``images`` (optional, from :func:`load_images`) holds every frame already resized, uint8
     (n, C, H, W) in the order of ``labels``: items are then served from memory, no HDF5 read or
-    resize per item.
+    resize per item. ``channels`` names the frame's channels and ``sensor_size`` (W, H) is the
+    frames' sensor, for the transforms.
     """
 
     def __init__(self, paths: Sequence[str | os.PathLike], labels: FrameLabels,
                  input_size: Sequence[int], augment: bool = False, flip_p: float = 0.5,
-                 max_shift: float = 0.1, seed: int = 0, images: np.ndarray | None = None):
+                 max_shift: float = 0.1, seed: int = 0, images: np.ndarray | None = None,
+                 transform: Transform | None = None,
+                 channels: Sequence[str] = ("frequency", "sae", "lif"),
+                 sensor_size: Sequence[int] = (346, 260)):
         self.paths = [str(Path(p)) for p in paths]
         self.labels = labels
         self.input_size = (int(input_size[0]), int(input_size[1]))
-        self.augment = augment
-        self.flip_p = float(flip_p)
-        self.max_shift = float(max_shift)
+        if transform is None and augment:
+            transform = default_augmentation(hflip_p=float(flip_p), translate=float(max_shift))
+        self.transform = transform
+        self.augment = transform is not None
         self.seed = int(seed)
+        self.channels = tuple(str(c) for c in channels)
+        w, h = int(sensor_size[0]), int(sensor_size[1])
+        self.pixel_aspect = (w / self.input_size[1]) / (h / self.input_size[0])
+        if self.transform is not None and labels.rects is None:
+            raise ValueError("augmenting needs the grasp rectangles (FrameLabels.rects)")
         self._handles: dict[int, h5py.Dataset] = {}
         self._pid: int | None = None
         if images is not None and (len(images) != len(labels)
@@ -170,33 +199,45 @@ class FramesDataset(Dataset):
         frame = self._frames(int(self.labels.file[i]))[int(self.labels.frame[i])]
         return resize_frame(frame, self.input_size)
 
-    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+    def __getitem__(self, key: int | tuple[int, int]) -> dict[str, torch.Tensor]:
+        epoch, i = (int(key[0]), int(key[1])) if isinstance(key, (tuple, list)) else (0, int(key))
         img = self.read_frame(i)
-        boxes = self.labels.boxes[i].copy()
-        if self.augment:
-            img, boxes = self._augment(img, boxes)
+        boxes = self.labels.boxes[i]
+        if self.transform is not None:
+            rng = np.random.default_rng([self.seed, epoch, i])
+            frame = self.transform(Frame(img, self.labels.rects[i], self.channels,
+                                         self.pixel_aspect), rng)
+            img, boxes = frame.image, boxes_of(frame.rects)
         image = torch.from_numpy(np.ascontiguousarray(img)).float().div_(255.0)
         return {"image": image, "class_id": torch.tensor(self.labels.class_id[i]),
-                "boxes": torch.from_numpy(boxes),
+                "boxes": torch.from_numpy(np.array(boxes, np.float32)),
                 "n_boxes": torch.tensor(int((~np.isnan(boxes).any(axis=1)).sum()))}
 
-    def _augment(self, img: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        rng = np.random.default_rng()
-        h, w = img.shape[1:]
-        if rng.random() < self.flip_p:
-            img = img[:, :, ::-1]
-            boxes = np.stack([1 - boxes[:, 2], boxes[:, 1], 1 - boxes[:, 0], boxes[:, 3]], axis=1)
-        dx = int(rng.integers(-int(self.max_shift * w), int(self.max_shift * w) + 1))
-        dy = int(rng.integers(-int(self.max_shift * h), int(self.max_shift * h) + 1))
-        if dx or dy:
-            shifted = np.zeros_like(img)
-            ys, yd = (slice(0, h - dy), slice(dy, h)) if dy >= 0 else (slice(-dy, h), slice(0, h + dy))
-            xs, xd = (slice(0, w - dx), slice(dx, w)) if dx >= 0 else (slice(-dx, w), slice(0, w + dx))
-            shifted[:, yd, xd] = img[:, ys, xs]
-            img = shifted
-            boxes = boxes + np.array([dx / w, dy / h, dx / w, dy / h], np.float32)
-            boxes = np.clip(boxes, 0.0, 1.0)  # NaN padding stays NaN
-        return img, boxes.astype(np.float32)
+
+class SeededEpochSampler(Sampler):
+    """Random order of ``n`` items, new every epoch and fixed by ``seed``; yields ``(epoch, i)``
+    so that the dataset seeds each item's augmentation with its epoch (workers and DDP ranks
+    hold copies of the dataset that never see the main process's epoch counter).
+
+    The epoch is set with :meth:`set_epoch`, as for PyTorch's ``DistributedSampler``: Lightning
+    calls it at the start of every epoch (a resumed run included), and
+    :class:`~evgrasp.training.GraspModule` does too through the data module, for the DDP case
+    where Lightning wraps this sampler. Iterating does not advance it (a DataLoader with
+    workers may call ``iter()`` more than once per epoch).
+    """
+
+    def __init__(self, n: int, seed: int = 0):
+        self.n, self.seed, self.epoch = int(n), int(seed), 0
+
+    def __len__(self) -> int:
+        return self.n
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def __iter__(self):
+        order = np.random.default_rng([self.seed, self.epoch, 7]).permutation(self.n)
+        return iter([(self.epoch, int(i)) for i in order])
 
 
 def load_images(paths: Sequence[str | os.PathLike], labels: FrameLabels,
