@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import time
+
 import pytorch_lightning as pl
+import torch
 from pytorch_lightning.callbacks import ModelCheckpoint
+from pytorch_lightning.utilities import rank_zero_info
 
 
 class GraspCheckpoint(ModelCheckpoint):
@@ -27,3 +31,78 @@ class GraspCheckpoint(ModelCheckpoint):
         super().on_validation_end(trainer, pl_module)
         if not self._should_save_on_train_epoch_end(trainer):
             self._refresh_last(trainer)
+
+
+class TimeBudget(pl.Callback):
+    """Fit the epoch plan to a time budget, so that a learning-rate schedule ends on time.
+
+    Whole epochs (training, validation, checkpoint) are timed from the second one on (the first
+    pays start-up costs). At the start of every later epoch the number of epochs that still fit
+    into ``minutes`` (counted from the start of training, resumed runs included) at the mean
+    epoch time so far gives the plan: ``max_epochs`` (never more than configured, and never
+    raised again once lowered) and the ``T_max`` of a ``CosineAnnealingLR``, so the decay reaches
+    its end instead of being cut off by ``max_time``. On a fast machine the configured epochs
+    fit and nothing changes. The plan is printed when it changes, kept in the checkpoint (a
+    resumed run keeps it) and available as :attr:`plan`.
+    """
+
+    def __init__(self, minutes: float, measure_epoch: int = 1, verbose: bool = True):
+        super().__init__()
+        if not minutes > 0:
+            raise ValueError(f"minutes must be positive, not {minutes}")
+        self.minutes, self.measure_epoch, self.verbose = float(minutes), int(measure_epoch), verbose
+        self.plan: dict | None = None
+        self._elapsed_before = 0.0
+        self._t0: float | None = None
+        self._timed: list[float] = []
+        self._epoch_t0: float | None = None
+
+    def _elapsed(self) -> float:
+        return self._elapsed_before + (time.perf_counter() - self._t0 if self._t0 else 0.0)
+
+    def on_train_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        self._t0 = time.perf_counter()
+        if self.plan is not None:
+            self._apply(trainer, self.plan["epochs"])
+
+    def on_train_epoch_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        now = time.perf_counter()
+        epoch = trainer.current_epoch
+        if self._epoch_t0 is not None:
+            self._timed.append(now - self._epoch_t0)
+        self._epoch_t0 = now if epoch >= self.measure_epoch else None
+        if not self._timed:
+            return
+        epoch_s = sum(self._timed) / len(self._timed)
+        configured = (self.plan or {}).get("configured_epochs")
+        if self.plan is None:
+            configured = int(trainer.max_epochs) if trainer.max_epochs not in (None, -1) else None
+        ceiling = self.plan["epochs"] if self.plan else configured
+        fit = epoch + int(max(self.minutes * 60 - self._elapsed(), 0.0) // epoch_s)
+        epochs = max(epoch + 1, fit if ceiling is None else min(ceiling, fit))
+        changed = self.plan is None or epochs != self.plan["epochs"]
+        self.plan = {"epochs": epochs, "configured_epochs": configured,
+                     "epoch_s": round(epoch_s, 2), "budget_min": self.minutes}
+        if changed:
+            self._apply(trainer, epochs)
+            if self.verbose:
+                if configured is not None and epochs >= configured:
+                    what = f"the configured {configured} epochs fit"
+                else:
+                    what = f"{epochs} epochs instead of {configured}, the schedule fitted to them"
+                rank_zero_info(f"evgrasp: time budget {self.minutes:g} min, an epoch takes "
+                               f"{epoch_s:.1f} s: {what}")
+
+    @staticmethod
+    def _apply(trainer: pl.Trainer, epochs: int) -> None:
+        trainer.fit_loop.max_epochs = epochs
+        for config in trainer.lr_scheduler_configs:
+            if isinstance(config.scheduler, torch.optim.lr_scheduler.CosineAnnealingLR):
+                config.scheduler.T_max = epochs
+
+    def state_dict(self) -> dict:
+        return {"plan": self.plan, "elapsed_s": self._elapsed()}
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        self.plan = state_dict.get("plan")
+        self._elapsed_before = float(state_dict.get("elapsed_s", 0.0))
