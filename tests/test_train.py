@@ -11,6 +11,7 @@ from conftest import ROOT, assert_clean_error, run_cli
 
 from evgrasp.data import GraspDataModule
 from evgrasp.data.toy import write_toy_frames
+from evgrasp.hardware import cpu_info, cuda_info, resolve_training_precision
 from evgrasp.training import GraspModule
 
 CONFIG = ROOT / "configs" / "egrasp.yaml"
@@ -50,6 +51,9 @@ def test_checkpoint_loads_alone_and_predicts(trained):
     assert hp.class_names == ["cup", "pen", "box"] and hp.input_size == [32, 32]
     assert hp.in_channels == 3 and hp.sensor_size == [64, 48] and hp.encoder["window_us"] == 20_000
     assert (hp.lambda_cls, hp.lambda_box, hp.lr) == (2.0, 0.5, 1e-3)
+    # configs/egrasp.yaml says precision: auto; the checkpoint records what it resolved to here
+    expected = resolve_training_precision("auto", "auto", cpu_info(), cuda_info())
+    assert (hp.precision, hp.precision_reason) == (expected.value, expected.reason)
     batch = next(iter(GraspDataModule([str(frames)], input_size=(32, 32), num_workers=0).test_dataloader()))
     with torch.no_grad():
         logits, box = module(batch["image"])
@@ -72,6 +76,18 @@ def test_test_writes_json_and_validate_runs(trained):
         assert 0.0 <= metrics[key] <= (10.0 if key == "test/loss" else 1.0), (key, metrics)
     assert abs(metrics["test/le"] - (1 - metrics["test/miou"])) < 1e-6
     assert metrics["n_test_frames"] == 6
+    assert (metrics["split"], metrics["test_on"]) == ("image", "test")
+    assert metrics["protocol"].startswith("image-wise")
+    # a checkpoint on a whole new file: every labelled frame, and the metrics file says so
+    new = work / "new.h5"
+    write_toy_frames(new, n_frames=9, classes=("cup", "pen", "box"), seed=7)
+    whole = work / "metrics" / "new.json"
+    proc = run_cli("test", "--config", CONFIG, "--data.frames", new, "--ckpt_path", ckpt,
+                   "--data.split", "all", "--data.num_workers", "0", "--metrics_json", whole,
+                   "--quiet", cwd=work)
+    assert proc.returncode == 0, proc.stderr
+    on_new = json.loads(whole.read_text())
+    assert on_new["n_test_frames"] == 9 and on_new["protocol"].startswith("every labelled frame")
     # without --metrics_json the file goes next to the checkpoint
     proc = run_cli("test", "--config", CONFIG, "--data.frames", frames, "--ckpt_path", ckpt,
                    "--data.num_workers", "0", "--quiet", cwd=work)
@@ -138,9 +154,19 @@ def test_ddp_two_processes_on_cpu(tmp_path):
     assert not Path(tmp_path / "runs" / "egrasp" / "version_1").exists()  # rank 1 logs nothing
 
 
-def test_demo_config_trains_from_memory_with_fused_adam(trained, tmp_path):
+@pytest.fixture(scope="module")
+def takes(tmp_path_factory):
+    """A frames file of 9 recordings, one class each, 3 per class: configs/demo.yaml splits it
+    recording-wise."""
+    frames = tmp_path_factory.mktemp("takes") / "takes.h5"
+    write_toy_frames(frames, n_frames=54, classes=("cup", "pen", "box"), n_recordings=9,
+                     class_per_recording=True, n_unlabelled=0)
+    return frames
+
+
+def test_demo_config_trains_from_memory_with_fused_adam(takes, tmp_path):
     """configs/demo.yaml stacked on the paper's config: cached frames, fused Adam, cosine lr."""
-    _, frames = trained
+    frames = takes
     demo = ROOT / "configs" / "demo.yaml"
     proc = run_cli("fit", "--config", CONFIG, "--config", demo, "--data.frames", frames,
                    "--model.input_size", "[32, 32]", "--trainer.max_epochs", "1",
@@ -156,3 +182,39 @@ def test_demo_config_trains_from_memory_with_fused_adam(trained, tmp_path):
 
     cfg = yaml.safe_load(demo.read_text())  # the schedule spans the demo's epochs
     assert ckpt["lr_schedulers"][0]["T_max"] == cfg["trainer"]["max_epochs"]
+
+
+def _budget_config(tmp_path: Path, minutes: float) -> Path:
+    cfg = tmp_path / f"budget_{minutes}.yaml"
+    cfg.write_text("trainer:\n  callbacks:\n    - class_path: evgrasp.training.callbacks.TimeBudget\n"
+                   f"      init_args: {{minutes: {minutes}}}\n")
+    return cfg
+
+
+@pytest.mark.parametrize(("minutes", "epochs"), [(0.0001, 3), (60.0, 5)])
+def test_time_budget_fits_the_cosine_schedule(takes, tmp_path, minutes, epochs):
+    """A budget too small for the configured 5 epochs: the epoch time is measured on epoch 1,
+    and at the start of epoch 2 the plan becomes 3 epochs with a cosine schedule over 3 (the
+    smallest plan: the epoch under way is finished). A big budget changes nothing. A resumed
+    run keeps the plan and trains no further."""
+    frames = takes
+    demo = ROOT / "configs" / "demo.yaml"
+    args = ["--config", CONFIG, "--config", demo, "--config", _budget_config(tmp_path, minutes),
+            "--data.frames", frames, "--model.input_size", "[32, 32]", "--trainer.max_epochs", "5",
+            "--lr_scheduler.init_args.T_max", "5", "--trainer.limit_train_batches", "2",
+            "--data.batch_size", "4",
+            "--trainer.limit_val_batches", "1", "--checkpoint.dirpath", tmp_path / "ckpt",
+            "--trainer.logger", "false"]
+    proc = run_cli("fit", *args, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    last = tmp_path / "ckpt" / "last.ckpt"
+    ckpt = torch.load(last, map_location="cpu", weights_only=False)
+    assert ckpt["epoch"] == epochs - 1
+    assert ckpt["lr_schedulers"][0]["T_max"] == epochs
+    (plan,) = [s["plan"] for s in ckpt["callbacks"].values() if "plan" in s]
+    assert plan["epochs"] == epochs and plan["configured_epochs"] == 5 and plan["epoch_s"] > 0
+    assert f"time budget {minutes:g} min" in proc.stderr, proc.stderr
+    proc = run_cli("fit", *args, "--ckpt_path", last, "--quiet", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    resumed = torch.load(last, map_location="cpu", weights_only=False)
+    assert resumed["global_step"] == ckpt["global_step"] == 2 * epochs  # no step more

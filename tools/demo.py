@@ -2,8 +2,9 @@
 
 Every step runs the real ``evgrasp`` command. Each step's output is complete or absent, so an
 interrupted demo picks up where it stopped when run again (training resumes from ``last.ckpt``).
-Outputs: ``runs/demo/metrics.json`` (the logged ``test/...`` keys), ``runs/demo/report.md`` with
-the Table VIII layout, ``runs/demo/curves.png``, ``runs/demo/predictions.png`` and, after the short
+Outputs: ``runs/demo/metrics.json`` (``recording/test/...``: the recordings the model never saw;
+``test/...``: frames held out of its training recordings, the paper's image-wise protocol),
+``runs/demo/report.md`` with the Table VIII layout for both, ``runs/demo/curves.png``, ``runs/demo/predictions.png`` and, after the short
 transfer step, ``runs/demo/transfer/metrics.json``.
 """
 
@@ -61,8 +62,8 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", type=Path, default=ROOT / "runs" / "demo")
     p.add_argument("--classes", type=int, default=10)
-    p.add_argument("--recordings-per-class", type=int, default=4)
-    p.add_argument("--seconds", type=float, default=2.0)
+    p.add_argument("--recordings-per-class", type=int, default=20)
+    p.add_argument("--seconds", type=float, default=0.4)
     p.add_argument("--epochs", type=int, default=None, help="override configs/demo.yaml")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
     p.add_argument("--no-transfer", action="store_true", help="skip the short transfer step")
@@ -82,22 +83,45 @@ def main() -> int:
         extra += ["--trainer.max_epochs", str(a.epochs),
                   "--lr_scheduler.init_args.T_max", str(a.epochs)]
     model = fit(configs, frames, out / "checkpoints", extra)
-    metrics = out / "metrics.json"
-    run("test", *[x for c in configs for x in ("--config", c)], "--data.frames", frames,
-        "--ckpt_path", model, "--metrics_json", metrics, "--trainer.logger", "false",
-        "--trainer.default_root_dir", out, "--quiet")
+    metrics = test_both_protocols(configs, frames, model, out)
 
     transfer_metrics = None
     if not a.no_transfer and (ROOT / "configs" / "demo_transfer.yaml").exists():
         transfer_metrics = transfer_step(out, model, a)
 
     wall = time.perf_counter() - t_start
-    report = write_report(out, frames, model, json.loads(metrics.read_text()), wall,
-                          transfer_metrics)
+    report = write_report(out, frames, model, metrics, wall, transfer_metrics)
     print(f"\ndemo finished in {wall / 60:.1f} min")
-    print(f"metrics: {metrics}")
+    print(f"metrics: {out / 'metrics.json'}")
     print(f"report:  {report}")
     return 0
+
+
+def test_both_protocols(configs: list[str], frames: Path, model: Path, out: Path) -> dict:
+    """Test the model on the recordings it never saw (configs/demo.yaml trains on a recording-wise
+    split) and on the frames held out of its training recordings (the paper's image-wise
+    protocol); ``out/metrics.json`` gets the image-wise figures under ``test/...`` and the
+    recording-wise ones under ``recording/test/...``."""
+    results = {}
+    for test_on in ("test", "holdout"):
+        target = out / f"metrics_{test_on}.json"
+        if not target.exists() or target.stat().st_mtime < model.stat().st_mtime:
+            run("test", *[x for c in configs for x in ("--config", c)], "--data.frames", frames,
+                "--ckpt_path", model, "--data.test_on", test_on, "--metrics_json", target,
+                "--trainer.logger", "false", "--trainer.default_root_dir", out, "--quiet")
+        results[test_on] = json.loads(target.read_text())
+    image, recording = results["holdout"], results["test"]
+    merged = {k: v for k, v in image.items() if k.startswith("test/")}
+    merged.update({f"recording/{k}": v for k, v in recording.items() if k.startswith("test/")})
+    merged.update({"checkpoint": str(model), "frames": image["frames"],
+                   "n_test_frames": image["n_test_frames"],
+                   "recording/n_test_frames": recording["n_test_frames"],
+                   "protocols": {"test/": image["protocol"], "recording/test/": recording["protocol"]}})
+    target = out / "metrics.json"
+    tmp = target.with_suffix(".json.partial")
+    tmp.write_text(json.dumps(merged, indent=2) + "\n")
+    tmp.replace(target)
+    return merged
 
 
 def transfer_step(out: Path, source_ckpt: Path, a: argparse.Namespace) -> dict:

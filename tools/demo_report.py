@@ -13,6 +13,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+ROOT = Path(__file__).resolve().parents[1]
 TABLE_KEYS = ["acc", "precision", "recall", "f1", "miou", "le",
               "jacc@0.25", "jacc@0.30", "jacc@0.35", "jacc@0.40"]
 TABLE_HEAD = ["Accuracy", "Precision", "Recall", "F1-Score", "Mean IoU", "LE",
@@ -26,16 +27,17 @@ PAPER_ROWS = {
 }
 
 
-def _metric(metrics: dict, key: str) -> float:
-    value = metrics.get(f"test/{key}")
+def _metric(metrics: dict, key: str, prefix: str = "test/") -> float:
+    value = metrics.get(f"{prefix}{key}")
     return math.nan if value is None else float(value)
 
 
-def table(rows: dict[str, dict]) -> str:
-    """Markdown table of test metrics per model, in the layout of seed 004's Table VIII."""
+def table(rows: dict[str, tuple[dict, str]]) -> str:
+    """Markdown table of test metrics per row (name -> (metrics, key prefix)), in the layout of
+    seed 004's Table VIII, the paper's rows below."""
     lines = ["| Model | " + " | ".join(TABLE_HEAD) + " |", "|---" * (len(TABLE_HEAD) + 1) + "|"]
-    for name, metrics in rows.items():
-        vals = [_metric(metrics, k) for k in TABLE_KEYS]
+    for name, (metrics, prefix) in rows.items():
+        vals = [_metric(metrics, k, prefix) for k in TABLE_KEYS]
         lines.append(f"| {name} | " + " | ".join(f"{v:.4f}" for v in vals) + " |")
     for name, vals in PAPER_ROWS.items():
         lines.append(f"| {name} | " + " | ".join(f"{v:.4f}" for v in vals) + " |")
@@ -93,7 +95,13 @@ def plot_predictions(frames: Path, ckpt: Path, out: Path, n: int = 16) -> Path:
 
     module = GraspModule.load_from_checkpoint(str(ckpt), map_location="cpu").eval()
     hp = module.hparams
-    dm = GraspDataModule([str(frames)], input_size=tuple(hp.input_size), num_workers=0)
+    import yaml  # the demo's split, as configs/demo.yaml (stacked on egrasp.yaml) sets it
+
+    data = {**yaml.safe_load((ROOT / "configs" / "egrasp.yaml").read_text())["data"],
+            **yaml.safe_load((ROOT / "configs" / "demo.yaml").read_text())["data"]}
+    keys = ("split", "val_fraction", "test_fraction", "seed", "holdout_fraction")
+    dm = GraspDataModule([str(frames)], input_size=tuple(hp.input_size), num_workers=0,
+                         **{k: data[k] for k in keys if k in data})
     test = dm.dataset("test")
     idx = np.linspace(0, len(test) - 1, min(n, len(test))).astype(int)
     items = [test[int(i)] for i in idx]
@@ -125,20 +133,64 @@ def plot_predictions(frames: Path, ckpt: Path, out: Path, n: int = 16) -> Path:
     return out
 
 
+def run_facts(ckpt: Path) -> dict:
+    """How the model was trained: precision (and why), epochs done and planned, the CPU."""
+    from evgrasp.hardware import machine_line
+
+    state = torch.load(str(ckpt), map_location="cpu", weights_only=False)
+    hp = state.get("hyper_parameters", {})
+    plan = next((v["plan"] for v in state.get("callbacks", {}).values()
+                 if isinstance(v, dict) and v.get("plan")), None)
+    return {"machine": machine_line(), "precision": hp.get("precision"),
+            "precision_reason": hp.get("precision_reason"),
+            "epochs_done": int(state.get("epoch", -1)) + 1, "plan": plan}
+
+
+def _plan_text(facts: dict) -> str:
+    plan = facts["plan"]
+    done = facts["epochs_done"]
+    if not plan:
+        return f"{done} epochs (the time budget had no plan to make)"
+    if plan["configured_epochs"] is not None and plan["epochs"] < plan["configured_epochs"]:
+        return (f"{done} epochs: an epoch took {plan['epoch_s']:.1f} s here, so the "
+                f"{plan['budget_min']:g}-minute budget held {plan['epochs']} of the configured "
+                f"{plan['configured_epochs']}, and the cosine schedule was fitted to them "
+                "(a faster machine trains more epochs; see BENCHMARKS.md)")
+    return f"{done} epochs: all configured epochs fitted into the {plan['budget_min']:g}-minute budget"
+
+
 def write_report(out: Path, frames: Path, ckpt: Path, metrics: dict, wall_s: float,
                  transfer_metrics: dict | None = None) -> Path:
-    """Write ``out/report.md`` with the metrics table and the two plots; returns its path."""
+    """Write ``out/report.md`` with the metrics tables and the two plots; returns its path."""
     curves = plot_curves(out, out / "curves.png", "CSA-AIncepNet on synthetic egrasp")
     grid = plot_predictions(frames, ckpt, out / "predictions.png")
-    rows = {"CSA-AIncepNet, synthetic egrasp (this run)": metrics}
+    facts = run_facts(ckpt)
+    rows = {"CSA-AIncepNet, synthetic egrasp: recordings never seen (recording-wise)":
+            (metrics, "recording/test/"),
+            "CSA-AIncepNet, synthetic egrasp: frames held out of the training recordings "
+            "(image-wise, the paper's protocol)": (metrics, "test/")}
     if transfer_metrics:
-        rows["CSA-AIncepNet, synthetic neuro with transfer (this run)"] = transfer_metrics
-    n_test = metrics.get("n_test_frames", "?")
+        rows["CSA-AIncepNet, synthetic neuro with transfer (image-wise)"] = (transfer_metrics,
+                                                                             "test/")
+    n_rec = metrics.get("recording/n_test_frames", "?")
+    n_img = metrics.get("n_test_frames", "?")
+    acc, miou = _metric(metrics, "acc", "recording/test/"), _metric(metrics, "miou", "recording/test/")
     text = f"""# evgrasp demo report
 
 Synthetic DAVIS346 `egrasp` recordings -> frequency/SAE/LIF frames (20 ms) -> CSA-AIncepNet
-(`configs/egrasp.yaml` + `configs/demo.yaml`), tested on {n_test} held-out frames
-(image-wise random split, as in the paper). Wall time of the whole demo: {wall_s / 60:.1f} min.
+(`configs/egrasp.yaml` + `configs/demo.yaml`), trained on a recording-wise split: whole
+recordings of every class are kept out of training for validation and test.
+
+**On recordings it never saw: accuracy {acc:.3f}, mean IoU {miou:.3f}** ({n_rec} frames). This is
+the figure to expect on a new recording. The paper's protocol (random frames, neighbours of
+training frames, here {n_img} frames held out of the training recordings) gives the second row.
+
+| run | |
+|---|---|
+| machine | {facts['machine'].removeprefix('Machine: ')} |
+| precision | {facts['precision']} ({facts['precision_reason']}) |
+| training | {_plan_text(facts)} |
+| wall time of the whole demo | {wall_s / 60:.1f} min |
 
 Checkpoint: `{ckpt}`. Frames: `{frames}`.
 
@@ -146,13 +198,14 @@ Checkpoint: `{ckpt}`. Frames: `{frames}`.
 
 {table(rows)}
 
-The paper's rows are its figures on the real datasets, for orientation only: the data differ.
+The paper's rows are its figures on the real datasets (image-wise), for orientation only: the
+data differ.
 
 ## Learning curves
 
 ![curves]({curves.name})
 
-## Test predictions
+## Test predictions (recordings never seen)
 
 ![predictions]({grid.name})
 """
