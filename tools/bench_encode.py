@@ -24,6 +24,7 @@ import numpy as np  # noqa: E402
 
 from evgrasp.encode import EncoderConfig, StreamEncoder, encode_events  # noqa: E402
 from evgrasp.events import Events  # noqa: E402
+from evgrasp.hardware import machine_line  # noqa: E402
 from evgrasp.io import read_events, write_recording  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -31,11 +32,6 @@ REAL = ROOT.parent / "shared" / "data" / "davis346_aestream.aedat4"
 WINDOW_US = 20_000
 
 
-def cpu_model() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return platform.processor() or "unknown"
 
 
 def tiled_real(n_min: int) -> Events:
@@ -127,6 +123,39 @@ def bench_dv(path: Path, n_events: int) -> float:
         surface.accept(window)
         surface.generateFrame()
     return n_events / (clock() - t0)
+
+
+#: dv-processing's whole job in a new process: open the file, read it, an Accumulator frame and
+#: a TimeSurface frame per 20 ms window (the peer of the whole `evgrasp encode` command)
+_DV_WHOLE = """
+import sys
+import dv_processing as dv
+rec = dv.io.MonoCameraRecording(sys.argv[1])
+store = dv.EventStore()
+while rec.isRunning():
+    batch = rec.getNextEventBatch()
+    if batch is not None and batch.size():
+        store.add(batch)
+res = rec.getEventResolution()
+acc, surface = dv.Accumulator(res), dv.TimeSurface(res)
+for ws in range(store.getLowestTime(), store.getHighestTime() + 1, int(sys.argv[2])):
+    window = store.sliceTime(ws, ws + int(sys.argv[2]))
+    acc.accept(window)
+    acc.generateFrame()
+    surface.accept(window)
+    surface.generateFrame()
+"""
+
+
+def bench_dv_whole(path: Path, n_events: int, repeat: int) -> float:
+    """dv-processing's whole job (a new Python process, as the command is): events per
+    wall-clock second, best of ``repeat``."""
+    best = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-c", _DV_WHOLE, str(path), str(WINDOW_US)], check=True)
+        best = min(best, time.perf_counter() - t0)
+    return n_events / best
 
 
 #: runs the CLI in-process and reports its own peak RSS (VmHWM of the new process image:
@@ -225,11 +254,20 @@ def main() -> None:
             if not args.skip_peers:
                 row["tonic ToFrame + ToTimesurface"] = bench_tonic(ev)
                 row["dv-processing Accumulator + TimeSurface"] = bench_dv(path, n)
+                dv_whole = bench_dv_whole(path, n, args.repeat)
+                row["dv-processing whole job in a new process (open, read, both frames per "
+                    "window), wall clock"] = dv_whole
+                row[f"`evgrasp encode` on {len(more)} cores / dv-processing whole job"] = \
+                    f"{more_wall / dv_whole:.2f}x"
+                row["ours 3 channels / dv-processing Accumulator + TimeSurface"] = \
+                    f"{row['ours 3 channels'] / row['dv-processing Accumulator + TimeSurface']:.2f}x"
+                row["ours frequency + SAE / dv-processing Accumulator + TimeSurface"] = \
+                    f"{row['ours frequency + SAE'] / row['dv-processing Accumulator + TimeSurface']:.2f}x"
             rows.append(row)
             print(row, file=sys.stderr)
     affinity = len(os.sched_getaffinity(0))
     load = os.getloadavg()[0]
-    print(f"Machine: {cpu_model()}, {os.cpu_count()} cores ({affinity} usable by this run), "
+    print(f"{machine_line()}; {affinity} cores usable by this run, "
           f"Python {platform.python_version()}, NUMBA_NUM_THREADS={os.environ['NUMBA_NUM_THREADS']}, "
           f"load average at the end {load:.1f}. Rates in M events per CPU second unless noted. "
           f"Start-up of `evgrasp encode` (a 1,000-event file, wall clock): {start_up:.2f} s.\n")

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import sys
 import tempfile
 import time
@@ -27,6 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from evgrasp.encode import EncoderConfig, StreamEncoder  # noqa: E402
+from evgrasp.hardware import cpu_info, machine_line, resolve_inference  # noqa: E402
 from evgrasp.inference import ModelSpec, Predictor, TorchBackend, preprocess  # noqa: E402
 from evgrasp.inference.onnx_export import export_onnx  # noqa: E402
 from evgrasp.inference.onnx_runtime import OnnxBackend  # noqa: E402
@@ -38,11 +38,6 @@ RECORDING = ROOT.parent / "shared" / "data" / "davis346_aestream.aedat4"
 NUM_CLASSES = 91  # E-Grasp
 
 
-def cpu_model() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return platform.processor() or "unknown"
 
 
 def matmul_peak(dtype: torch.dtype, n: int = 2048, seconds: float = 1.5) -> float:
@@ -198,6 +193,14 @@ def demo_input_size() -> tuple[int, int] | None:
     return (int(size[0]), int(size[1])) if size else None
 
 
+#: the bench's row for each (runtime, precision) that ``auto`` can pick
+AUTO_ROWS = {("torch", "fp32"): "PyTorch eager fp32",
+             ("torch", "bf16"): "PyTorch bf16 + channels-last",
+             ("onnxruntime", "fp32"): "ONNX Runtime fp32",
+             ("openvino", "fp32"): "OpenVINO fp32 (`--runtime openvino`)",
+             ("openvino", "bf16"): "OpenVINO bf16 (`--runtime openvino --precision bf16`)"}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--threads", type=int, default=2)
@@ -217,8 +220,7 @@ def main() -> int:
     load = os.getloadavg()
     peak32, peak16 = matmul_peak(torch.float32), matmul_peak(torch.bfloat16)
     bandwidth = memory_bandwidth()
-    print(f"Machine: {cpu_model()}, {os.cpu_count()} cores visible, {args.threads} threads; "
-          f"torch {torch.__version__}; load average before the run "
+    print(f"{machine_line()}; {args.threads} threads; load average before the run "
           f"{load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f}")
     print(f"Matmul peak at the start (2048^2, best run): fp32 {peak32:.0f} GFLOP/s, "
           f"bf16 {peak16:.0f} GFLOP/s; "
@@ -287,6 +289,14 @@ def main() -> int:
                              f"({paced_med:.1f} paced) = {ratio:.1f}x the FLOP limit at its own "
                              f"precision's peak, {med / fp32_limit:.1f}x the fp32 FLOP limit "
                              f"({fp32_limit:.1f} ms)")
+            by_name = {n: m for m, n, _, _ in results}
+            for kind, is_onnx in (("a .ckpt", False), ("a .onnx", True)):
+                rt, prec = resolve_inference("auto", "auto", is_onnx, cpu_info(), with_openvino)
+                row = AUTO_ROWS.get((rt.value, prec.value))
+                if row in by_name:
+                    summaries.append(f"{size[0]}x{size[1]}: `--runtime auto --precision auto` "
+                                     f"with {kind} runs {row}: {by_name[row]:.1f} ms, "
+                                     f"{by_name[row] / med:.2f}x the fastest path")
     enc_ms = encode_only(pieces, sensor, args.repeats)
     print(f"\nEncode alone (StreamEncoder.push of one window's events): median "
           f"{np.median(enc_ms):.2f} ms, p99 {np.percentile(enc_ms, 99):.2f} ms; preprocessing "

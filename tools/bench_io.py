@@ -33,6 +33,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from evgrasp.hardware import machine_line
+
 ROOT = Path(__file__).resolve().parents[1]
 SOURCE = ROOT.parent / "shared" / "data" / "davis346_aestream.aedat4"
 EXT = {"aedat2": ".aedat", "aedat3": ".aedat3", "aedat4": ".aedat4", "npy": ".npy"}
@@ -224,14 +226,8 @@ def bench_writers(work: Path, n_events: int, repeat: int) -> list[tuple]:
 
 
 def machine() -> str:
-    model = "unknown CPU"
-    with open("/proc/cpuinfo") as f:
-        for line in f:
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
     load = os.getloadavg()
-    return (f"{model}, {os.cpu_count()} cores, load average {load[0]:.1f} at start "
+    return (f"{machine_line().removeprefix('Machine: ')}, load average {load[0]:.1f} at start "
             f"(shared machine), Python {platform.python_version()}")
 
 

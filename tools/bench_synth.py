@@ -11,25 +11,14 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import tempfile
 import time
-from pathlib import Path
 
 import cv2
 import numpy as np
 
+from evgrasp.hardware import machine_line
 from evgrasp.synth import SynthOptions, SynthRecording, plan, write_one
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def main() -> None:
@@ -60,7 +49,7 @@ def main() -> None:
                         write_cpu += time.process_time() - c0
             rec_s = args.seconds * args.repeat
             rows.append((domain, light, sim_cpu, write_cpu, rec_s, n_events))
-    print(f"Machine: {cpu_model()}, {os.cpu_count()} cores; load average "
+    print(f"{machine_line()}; load average "
           f"{os.getloadavg()[0]:.1f} at the end; numpy {np.__version__}, "
           f"OpenCV {cv2.__version__} (1 thread)\n")
     print("| domain | light | recording s | events/s | simulate: CPU s | simulate: rec s per "

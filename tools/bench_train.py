@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import argparse
 import inspect
-import os
-import platform
 import tempfile
 import time
 from pathlib import Path
@@ -23,14 +21,8 @@ import torch
 
 from evgrasp.data import GraspDataModule
 from evgrasp.data.toy import write_toy_frames
+from evgrasp.hardware import machine_line
 from evgrasp.training import GraspModule, grasp_loss
-
-
-def cpu_model() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return platform.processor() or "unknown"
 
 
 def train_rate(size: int, batch: int, steps: int, bf16: bool, channels_last: bool,
@@ -91,7 +83,7 @@ def main() -> None:
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    print(f"Machine: {cpu_model()}, {os.cpu_count()} cores, torch {torch.__version__}, "
+    print(f"{machine_line()}, "
           f"{torch.get_num_threads()} threads, batch {args.batch}\n")
     print("| input | precision | layout | train images/s |")
     print("|---|---|---|---|")
