@@ -41,7 +41,11 @@ NUM_CLASSES = 91  # E-Grasp
 
 
 def matmul_peak(dtype: torch.dtype, n: int = 2048, seconds: float = 1.5) -> float:
-    """Practical peak GFLOP/s: a large square matmul, best of repeated runs."""
+    """Practical peak GFLOP/s: a large square matmul, best of repeated runs. On a CPU without
+    bf16 units a bf16 matmul is emulated (one 2048^3 product took over 30 s on an AVX2 EPYC),
+    so there the bf16 paths are judged against the fp32 peak, which is what runs them."""
+    if dtype == torch.bfloat16 and not cpu_info().native_bf16:
+        dtype = torch.float32
     a, b = torch.rand(n, n).to(dtype), torch.rand(n, n).to(dtype)
     a @ b
     best, end = float("inf"), time.perf_counter() + seconds
@@ -222,8 +226,9 @@ def main() -> int:
     bandwidth = memory_bandwidth()
     print(f"{machine_line()}; {args.threads} threads; load average before the run "
           f"{load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f}")
+    bf16_note = "" if cpu_info().native_bf16 else " (no bf16 units: the fp32 peak)"
     print(f"Matmul peak at the start (2048^2, best run): fp32 {peak32:.0f} GFLOP/s, "
-          f"bf16 {peak16:.0f} GFLOP/s; "
+          f"bf16 {peak16:.0f} GFLOP/s{bf16_note}; "
           f"memory bandwidth (256 MiB copy, best of 5): {bandwidth:.1f} GB/s")
     print(f"Windows: 20 ms windows of {RECORDING.name} ({len(events) / len(pieces):.0f} events "
           f"per window), encoded frequency+SAE+LIF at {sensor[0]}x{sensor[1]}\n")
