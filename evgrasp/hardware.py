@@ -16,6 +16,8 @@ import platform
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from evgrasp.utils import usable_cores
+
 #: values of ``trainer.precision`` besides "auto" (Lightning's names) ...
 TRAINING_PRECISIONS = ("32-true", "bf16-mixed", "16-mixed", "bf16-true", "16-true", "64-true",
                        "transformer-engine", "transformer-engine-float16")
@@ -63,8 +65,8 @@ class CpuInfo:
         return " ".join(dict.fromkeys(found)) or "none reported"
 
     def describe(self) -> str:
-        """One line: model, cores and vector extensions (what every benchmark prints)."""
-        return f"{self.model}, {self.cores} cores, {self.extensions()}"
+        """One line: model, vector extensions and usable cores (what every benchmark prints)."""
+        return f"{self.model} ({self.vector_isa}: {self.extensions()}), {self.cores} usable cores"
 
 
 @dataclass(frozen=True)
@@ -77,20 +79,22 @@ class CudaInfo:
 
 @dataclass(frozen=True)
 class Choice:
-    """A resolved setting and the reason for it (printed once, stored with the run)."""
+    """A resolved setting and the reason for it (printed once, stored with the run);
+    ``emulated``: bf16 asked for where the hardware emulates it (it runs, several times slower)."""
 
     value: str
     reason: str
+    emulated: bool = False
 
 
 def read_cpu_info(cpuinfo: str | os.PathLike = "/proc/cpuinfo") -> CpuInfo:
     """The CPU's model and flags from ``/proc/cpuinfo`` (Linux); elsewhere the model only."""
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    cores = usable_cores()
     machine = platform.machine().lower()
     try:
         text = Path(cpuinfo).read_text(errors="replace")
     except OSError:
-        return CpuInfo(platform.processor() or machine or "unknown CPU", frozenset(), cores or 1,
+        return CpuInfo(platform.processor() or machine or "unknown CPU", frozenset(), cores,
                        machine, detected=False)
     model, flags = "", ""
     for line in text.splitlines():
@@ -101,7 +105,7 @@ def read_cpu_info(cpuinfo: str | os.PathLike = "/proc/cpuinfo") -> CpuInfo:
         elif key in ("flags", "features") and not flags:
             flags = value
     return CpuInfo(model or platform.processor() or machine or "unknown CPU",
-                   frozenset(flags.split()), cores or 1, machine, detected=bool(flags))
+                   frozenset(flags.split()), cores, machine, detected=bool(flags))
 
 
 _CPU: CpuInfo | None = None
@@ -143,7 +147,8 @@ def resolve_training_precision(requested: str | int | None, accelerator: str,
         value = str(requested)
         if (not on_gpu and value.startswith("bf16") and cpu.detected and not cpu.native_bf16):
             return Choice(value, f"requested; {cpu.model} has no bf16 units ({cpu.extensions()}), "
-                                 "so bf16 is emulated and slow (8x fp32 measured on AVX2)")
+                                 "so bf16 is emulated and slow (8x fp32 measured on AVX2)",
+                          emulated=True)
         return Choice(value, "requested")
     if on_gpu:
         if cuda is None:
@@ -159,11 +164,6 @@ def resolve_training_precision(requested: str | int | None, accelerator: str,
         units = "AMX-BF16" if "amx_bf16" in cpu.flags else "AVX512-BF16"
         return Choice("bf16-mixed", f"auto: {cpu.model} has {units} units")
     return Choice("32-true", f"auto: {cpu.model} has no bf16 units ({cpu.extensions()}), fp32")
-
-
-def emulated_bf16(choice: Choice) -> bool:
-    """Whether a resolved choice is bf16 where the hardware would emulate it."""
-    return "emulated" in choice.reason
 
 
 def resolve_inference(runtime: str | None, precision: str | None, model_is_onnx: bool,
@@ -197,7 +197,7 @@ def resolve_inference(runtime: str | None, precision: str | None, model_is_onnx:
                       else "auto: the CPU's features could not be read")
 
 
-def machine_line(precision: str | None = None) -> str:
+def machine_line() -> str:
     """What every benchmark prints first: CPU, vector extensions, cores, library versions."""
     from importlib import metadata
 
@@ -207,7 +207,4 @@ def machine_line(precision: str | None = None) -> str:
             versions.append(f"{name} {metadata.version(name)}")
         except metadata.PackageNotFoundError:
             pass
-    cpu = cpu_info()
-    text = (f"Machine: {cpu.model} ({cpu.vector_isa}: {cpu.extensions()}), {cpu.cores} usable "
-            f"cores of {os.cpu_count()}; {', '.join(versions)}")
-    return text + (f"; precision {precision}" if precision else "")
+    return f"Machine: {cpu_info().describe()} of {os.cpu_count()}; {', '.join(versions)}"

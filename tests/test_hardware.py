@@ -11,7 +11,6 @@ from evgrasp.hardware import (
     CpuInfo,
     CudaInfo,
     cpu_info,
-    emulated_bf16,
     read_cpu_info,
     resolve_inference,
     resolve_training_precision,
@@ -42,7 +41,7 @@ T4 = CudaInfo("Tesla T4", bf16=False)
 def test_auto_resolves_by_hardware(accelerator, cpu, cuda, expected):
     choice = resolve_training_precision("auto", accelerator, cpu, cuda)
     assert choice.value == expected
-    assert choice.reason.startswith("auto:") and not emulated_bf16(choice)
+    assert choice.reason.startswith("auto:") and not choice.emulated
     assert resolve_training_precision(None, accelerator, cpu, cuda) == choice
 
 
@@ -57,11 +56,11 @@ def test_reasons_name_the_hardware():
 @pytest.mark.parametrize("value", ["bf16-mixed", "bf16-true", "bf16"])
 def test_explicit_bf16_is_kept_and_flagged_where_emulated(value):
     choice = resolve_training_precision(value, "auto", EPYC_AVX2, None)
-    assert choice.value == value and emulated_bf16(choice) and "emulated" in choice.reason
-    assert not emulated_bf16(resolve_training_precision(value, "auto", XEON_AMX, None))
-    assert not emulated_bf16(resolve_training_precision(value, "gpu", EPYC_AVX2, A100))
+    assert choice.value == value and choice.emulated and "emulated" in choice.reason
+    assert not resolve_training_precision(value, "auto", XEON_AMX, None).emulated
+    assert not resolve_training_precision(value, "gpu", EPYC_AVX2, A100).emulated
     # unreadable CPU facts: no claim either way
-    assert not emulated_bf16(resolve_training_precision(value, "cpu", UNKNOWN, None))
+    assert not resolve_training_precision(value, "cpu", UNKNOWN, None).emulated
 
 
 @pytest.mark.parametrize("value", ["32-true", "16-mixed", "64-true", 32, "32"])

@@ -38,8 +38,6 @@ RECORDING = ROOT.parent / "shared" / "data" / "davis346_aestream.aedat4"
 NUM_CLASSES = 91  # E-Grasp
 
 
-
-
 def matmul_peak(dtype: torch.dtype, n: int = 2048, seconds: float = 1.5) -> float:
     """Practical peak GFLOP/s: a large square matmul, best of repeated runs. On a CPU without
     bf16 units a bf16 matmul is emulated (one 2048^3 product took over 30 s on an AVX2 EPYC),
@@ -222,7 +220,8 @@ def main() -> int:
     pieces, events = windows_of_recording()
     sensor = events.sensor_size
     load = os.getloadavg()
-    peak32, peak16 = matmul_peak(torch.float32), matmul_peak(torch.bfloat16)
+    peak32 = matmul_peak(torch.float32)
+    peak16 = matmul_peak(torch.bfloat16) if cpu_info().native_bf16 else peak32
     bandwidth = memory_bandwidth()
     print(f"{machine_line()}; {args.threads} threads; load average before the run "
           f"{load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f}")

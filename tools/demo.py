@@ -23,6 +23,8 @@ sys.path.insert(0, str(ROOT / "tools"))
 
 from demo_report import write_report  # noqa: E402
 
+from evgrasp.utils import atomic_output  # noqa: E402
+
 EVGRASP = str(Path(sys.executable).with_name("evgrasp"))
 
 
@@ -117,10 +119,8 @@ def test_both_protocols(configs: list[str], frames: Path, model: Path, out: Path
                    "n_test_frames": image["n_test_frames"],
                    "recording/n_test_frames": recording["n_test_frames"],
                    "protocols": {"test/": image["protocol"], "recording/test/": recording["protocol"]}})
-    target = out / "metrics.json"
-    tmp = target.with_suffix(".json.partial")
-    tmp.write_text(json.dumps(merged, indent=2) + "\n")
-    tmp.replace(target)
+    with atomic_output(out / "metrics.json", force=True) as tmp:
+        tmp.write_text(json.dumps(merged, indent=2) + "\n")
     return merged
 
 

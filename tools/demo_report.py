@@ -13,6 +13,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from evgrasp.utils import atomic_output  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 TABLE_KEYS = ["acc", "precision", "recall", "f1", "miou", "le",
               "jacc@0.25", "jacc@0.30", "jacc@0.35", "jacc@0.40"]
@@ -210,7 +212,6 @@ data differ.
 ![predictions]({grid.name})
 """
     report = out / "report.md"
-    tmp = report.with_suffix(".md.partial")
-    tmp.write_text(text)
-    tmp.replace(report)
+    with atomic_output(report, force=True) as tmp:
+        tmp.write_text(text)
     return report

@@ -211,9 +211,9 @@ class EventDropout(Transform):
             return frame
         q = rng.uniform(*self.rate)
         names = list(frame.channels)
-        image = frame.image.copy()
         if "frequency" not in names:
             return frame
+        image = frame.image.copy()
         f = names.index("frequency")
         n = _count(image[f]).astype(np.int64)
         kept = rng.binomial(n, 1.0 - q)

@@ -74,10 +74,11 @@ class TimeBudget(pl.Callback):
         if not self._timed:
             return
         epoch_s = sum(self._timed) / len(self._timed)
-        configured = (self.plan or {}).get("configured_epochs")
-        if self.plan is None:
+        if self.plan is None:  # the first plan: the configured epochs are the ceiling
             configured = int(trainer.max_epochs) if trainer.max_epochs not in (None, -1) else None
-        ceiling = self.plan["epochs"] if self.plan else configured
+            ceiling = configured
+        else:  # a later one only lowers the plan
+            configured, ceiling = self.plan["configured_epochs"], self.plan["epochs"]
         fit = epoch + int(max(self.minutes * 60 - self._elapsed(), 0.0) // epoch_s)
         epochs = max(epoch + 1, fit if ceiling is None else min(ceiling, fit))
         changed = self.plan is None or epochs != self.plan["epochs"]

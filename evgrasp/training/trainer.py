@@ -8,7 +8,7 @@ from typing import Any
 import pytorch_lightning as pl
 from pytorch_lightning.utilities import rank_zero_info, rank_zero_only
 
-from evgrasp.hardware import Choice, cpu_info, cuda_info, emulated_bf16, resolve_training_precision
+from evgrasp.hardware import Choice, cpu_info, cuda_info, resolve_training_precision
 
 
 class EvgraspTrainer(pl.Trainer):
@@ -31,7 +31,7 @@ class EvgraspTrainer(pl.Trainer):
                  **kwargs: Any) -> None:
         accel = accelerator if isinstance(accelerator, str) else type(accelerator).__name__
         choice = resolve_training_precision(precision, accel.lower(), cpu_info(), _cuda(accel))
-        if emulated_bf16(choice):  # it runs, several times slower than fp32
+        if choice.emulated:
             _warn(f"precision {choice.value}: {choice.reason}")
         self.precision_choice: Choice = choice
         super().__init__(precision=choice.value, accelerator=accelerator, **kwargs)
