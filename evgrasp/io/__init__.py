@@ -44,12 +44,15 @@ def read_events(path: str | os.PathLike) -> Events:
 
 
 def write_recording(path: str | os.PathLike, chunks: Iterable[Events] | Events,
-                    sensor_size: tuple[int, int], camera: str = "", force: bool = True) -> int:
+                    sensor_size: tuple[int, int], camera: str = "", force: bool = True,
+                    module: str = "evgrasp") -> int:
     """Write events to ``path`` in the format its extension names; returns the event count.
 
     ``.aedat`` = AEDAT 2.0, ``.aedat3`` = 3.1, ``.aedat4`` = 4.0 (time-sorted events), ``.npy`` =
-    structured array plus a ``.npy.json`` sidecar with size and camera. The file appears only
-    when complete (temporary file renamed); ``force=False`` refuses an existing file.
+    structured array plus a ``.npy.json`` sidecar with size and camera. ``module`` names the
+    writing program where the format has a field for it (AEDAT 4.0's ``originalModuleName``).
+    The file appears only when complete (temporary file renamed); ``force=False`` refuses an
+    existing file.
     """
     path = Path(path)
     fmt = format_for_output(path)
@@ -67,7 +70,8 @@ def write_recording(path: str | os.PathLike, chunks: Iterable[Events] | Events,
         else:
             from evgrasp.io.npy import write_npy as write
         try:
-            total = write(tmp, checked, sensor_size, camera)
+            total = (write(tmp, checked, sensor_size, camera, module) if fmt == "aedat4"
+                     else write(tmp, checked, sensor_size, camera))
         except EvgraspError as exc:
             # a writer refusing the events names the file it writes: the temporary one
             if type(exc) is EvgraspError and str(tmp) in str(exc):

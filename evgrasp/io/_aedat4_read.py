@@ -40,6 +40,7 @@ class Aedat4Header:
     sensor_size: tuple[int, int]
     camera: str
     file_size: int
+    module: str = ""          # originalModuleName: the program that wrote the stream
 
     @property
     def compression_name(self) -> str:
@@ -116,17 +117,19 @@ def read_header(path: str | os.PathLike) -> Aedat4Header:
         text = data[text_at + 4:text_at + 4 + n].decode("utf-8")
     except UnicodeDecodeError as exc:
         raise flat.fail(text_at + 4 + exc.start, "infoNode is not UTF-8") from None
-    stream_id, sensor_size, camera = event_stream(path, text, start + text_at + 4)
+    stream_id, sensor_size, camera, module = event_stream(path, text, start + text_at + 4)
     return Aedat4Header(compression, table_position, start + length, stream_id, sensor_size,
-                        camera, size)
+                        camera, size, module)
 
 
 def event_stream(path: str | os.PathLike, text: str,
-                 offset: int | None = None) -> tuple[int, tuple[int, int], str]:
-    """(stream id, sensor size, camera) of the first EVTS stream the infoNode XML describes.
+                 offset: int | None = None) -> tuple[int, tuple[int, int], str, str]:
+    """(stream id, sensor size, camera, module) of the first EVTS stream the infoNode XML
+    describes.
 
     DV lists each output stream as ``<node name="ID">`` under ``outInfo``, with attributes
-    ``typeIdentifier`` and an ``info`` node holding ``sizeX``, ``sizeY`` and ``source``.
+    ``typeIdentifier`` and ``originalModuleName`` and an ``info`` node holding ``sizeX``,
+    ``sizeY`` and ``source``.
     """
     try:
         root = ET.fromstring(text)
@@ -147,7 +150,8 @@ def event_stream(path: str | os.PathLike, text: str,
         if not (0 < width <= 0x8000 and 0 < height <= 0x8000):
             raise FormatError(path, f"AEDAT 4.0 event stream {name} has a bad sensor size "
                                     f"{width}x{height}", offset)
-        return int(name), (width, height), (values.get("source") or "").strip()
+        return (int(name), (width, height), (values.get("source") or "").strip(),
+                (_attrs(node).get("originalModuleName") or "").strip())
     raise FormatError(path, "AEDAT 4.0 file has no event stream", offset)
 
 

@@ -25,15 +25,16 @@ PACKET_EVENTS = 1 << 15
 
 
 def write_aedat4(path: Path, chunks: Iterable[Events], sensor_size: tuple[int, int],
-                 camera: str) -> int:
+                 camera: str, module: str = "evgrasp") -> int:
     """Write an AEDAT 4.0 file (one LZ4 event stream, with a data table); the event count.
 
     Our own vectorised encoder (:mod:`evgrasp.io._aedat4_format`): the events are copied into
     packets of at most :data:`PACKET_EVENTS` 16-byte structs, each packet is one LZ4 frame, and
-    the FileDataTable at the end lets DV and dv-processing seek by time. The file appears at
-    ``path`` only when complete.
+    the FileDataTable at the end lets DV and dv-processing seek by time. ``module`` names the
+    writing program (DV's ``originalModuleName``). The file appears at ``path`` only when
+    complete.
     """
-    info = fmt.info_xml(sensor_size, camera or "evgrasp", "evgrasp")
+    info = fmt.info_xml(sensor_size, camera or "evgrasp", module or "evgrasp")
     header = fmt.io_header(info, -1)
     packet = np.zeros(fmt.EVENT_PACKET_HEAD + fmt.EVENT_STRUCT.itemsize * PACKET_EVENTS,
                       np.uint8)
