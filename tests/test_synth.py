@@ -2,20 +2,30 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from evgrasp.labels import read_labels_csv, write_labels_csv
 from evgrasp.synth import (
+    PLAIN,
     SENSOR_SIZE,
     DvsParams,
     DvsSimulator,
+    Scene,
     SynthOptions,
     SynthRecording,
+    draw_look,
+    dvs_params,
     make_class,
     make_classes,
+    make_distractor,
+    make_trajectory,
     plan,
 )
+from evgrasp.synth.look import LIGHT_RANGE, MAX_TILT_DEG
+from evgrasp.synth.scene import keystone_margin, project
 
 W, H = SENSOR_SIZE
 WINDOW_US = 20_000
@@ -103,10 +113,96 @@ def test_labels_inside_sensor_at_1khz(tmp_path, domain):
         labels = read_labels_csv(path, sensor_size=SENSOR_SIZE)
         name, now = labels.for_window(20_000)
         assert name == rec.spec.class_name and now.shape == (g, 4, 2)
-        # the rectangle keeps its shape (a rigid, scaled motion): opposite sides equal
-        side = np.linalg.norm(rects[:, 1] - rects[:, 0], axis=1)
-        opposite = np.linalg.norm(rects[:, 2] - rects[:, 3], axis=1)
-        assert np.allclose(side, opposite, rtol=1e-3)
+        # a rectangle seen by a tilted camera: opposite sides differ by the keystone only
+        k = keystone_margin(rec.look, SENSOR_SIZE)
+        for a, b, c, d in ((0, 1, 3, 2), (1, 2, 0, 3)):
+            side = np.linalg.norm(rects[:, b] - rects[:, a], axis=1)
+            opposite = np.linalg.norm(rects[:, d] - rects[:, c], axis=1)
+            ratio = side / opposite
+            assert np.all(np.abs(np.log(ratio)) <= 2 * np.log(1 / (1 - k)) + 1e-9)
+
+
+def test_a_straight_down_camera_keeps_rectangles_rectangles():
+    obj = make_class(0, 0, "egrasp")
+    traj = make_trajectory(np.random.default_rng(0), obj, "egrasp", SENSOR_SIZE, PLAIN)
+    rects = project(traj.homographies(np.linspace(0, 2, 201)),
+                    obj.grasps.reshape(-1, 2)).reshape(-1, 4, 2)
+    side = np.linalg.norm(rects[:, 1] - rects[:, 0], axis=1)
+    opposite = np.linalg.norm(rects[:, 2] - rects[:, 3], axis=1)
+    assert np.allclose(side, opposite, rtol=1e-9)
+
+
+@pytest.mark.parametrize("domain", ["egrasp", "neuro"])
+def test_the_most_tilted_camera_keeps_object_and_grasps_in_view(domain):
+    """Worst case of every draw: the largest tilt towards a corner, the fastest motion."""
+    t = np.linspace(0, 4, 2001)
+    for i in range(6):
+        obj = make_class(i, 0, domain)
+        look = replace(PLAIN, tilt=np.radians(MAX_TILT_DEG), tilt_dir=np.pi / 4 + i * np.pi / 2,
+                       speed=1.6, speed_wobble=(0.7, 1.5, 0.0))
+        traj = make_trajectory(np.random.default_rng(i), obj, domain, SENSOR_SIZE, look)
+        outline = np.concatenate([p for p, sign in obj.primitives if sign > 0]
+                                 + [obj.grasps.reshape(-1, 2)])
+        pts = project(traj.homographies(t), outline)
+        assert pts[..., 0].min() > 0 and pts[..., 0].max() < W
+        assert pts[..., 1].min() > 0 and pts[..., 1].max() < H
+
+
+def test_time_warp_never_runs_backwards_and_keeps_mean_speed():
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        look = draw_look(rng, "egrasp", "bright")
+        t = np.linspace(0, 10, 10_001)
+        tau = look.time_warp(t)
+        assert tau[0] == 0.0 and np.all(np.diff(tau) > 0)
+        assert tau[-1] / 10 == pytest.approx(look.speed, rel=0.1 / 10 / look.speed_wobble[1] + 0.02)
+
+
+def test_every_recording_has_its_own_look():
+    """Light, speed, tilt, table, distractors and sensor noise vary between recordings of one
+    class, and the light setting shifts the light level by an order of magnitude."""
+    recs = [_recording(seconds=0.05, class_id=0, index=j) for j in range(12)]
+    looks = [r.look for r in recs]
+    assert len({lk.illumination for lk in looks}) == 12
+    assert len({lk.tilt for lk in looks}) == 12 and len({lk.speed for lk in looks}) == 12
+    assert len({lk.table for lk in looks}) >= 3
+    assert len({lk.distractors for lk in looks}) >= 2
+    assert all(LIGHT_RANGE["bright"][0] <= lk.illumination <= LIGHT_RANGE["bright"][1]
+               for lk in looks)
+    dim = [_recording(light="dim", seconds=0.05, index=j).look.illumination for j in range(12)]
+    assert max(dim) < 0.1 * min(lk.illumination for lk in looks)
+    params = [dvs_params("egrasp", "bright", np.random.default_rng(j)) for j in range(12)]
+    assert len({p.refractory_us for p in params}) == 12
+    assert len({p.background_hz for p in params}) == 12
+    assert all(100 <= p.refractory_us <= 500 and 0.01 <= p.background_hz <= 5 for p in params)
+
+
+def test_distractors_are_smaller_than_any_class_and_not_on_the_object():
+    rng = np.random.default_rng(0)
+    smallest = min(c.radius for d in ("egrasp", "neuro") for c in make_classes(20, 0, d))
+    assert max(make_distractor(rng).radius for _ in range(200)) < smallest
+    # on the table around the object, clear of it and of its grasps, and visible
+    for i in range(4):
+        obj = make_class(i, 0, "egrasp")
+        traj = make_trajectory(np.random.default_rng(i), obj, "egrasp")
+        scene = Scene(obj, traj, np.random.default_rng(i), replace(PLAIN, distractors=3))
+        plain = Scene(obj, traj, np.random.default_rng(i), PLAIN)
+        assert len(scene.distractors) == 3
+        for d, centre in scene.distractors:
+            assert np.hypot(*centre) >= obj.radius + d.radius + 6
+        assert not np.allclose(scene.canvas, plain.canvas)
+
+
+def test_class_seed_gives_new_recordings_of_the_same_classes():
+    base = SynthOptions(classes=3, recordings_per_class=1, seconds=0.05, seed=0)
+    other = replace(base, seed=7, class_seed=0)
+    assert [s.name for s in plan(base)] == [s.name for s in plan(other)]
+    a, b = SynthRecording(base, plan(base)[2]), SynthRecording(other, plan(other)[2])
+    assert np.array_equal(a.obj.grasps, b.obj.grasps)
+    assert a.look != b.look and a.trajectory.theta0 != b.trajectory.theta0
+    # without class_seed another seed makes other classes
+    c = SynthRecording(replace(base, seed=7), plan(replace(base, seed=7))[2])
+    assert not np.array_equal(a.obj.grasps, c.obj.grasps)
 
 
 def test_signal_inside_the_grasp_box_far_above_background():

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 from conftest import assert_clean_error, run_cli
 
+from evgrasp.io._aedat4_read import read_header
 from evgrasp.labels import read_labels_csv
-from evgrasp.synth import SynthOptions, plan
+from evgrasp.synth import GENERATOR, SYNTH_VERSION, SynthOptions, plan
 
 TINY = ("--classes", "2", "--recordings-per-class", "1", "--seconds", "0.2", "--quiet")
 
@@ -30,7 +31,9 @@ def test_writes_aedat4_labels_classes_and_manifest(tiny_dataset):
     manifest = json.loads((tiny_dataset / "manifest.json").read_text())
     assert manifest["complete"] is True and manifest["seed"] == 0
     assert manifest["options"] == {"classes": 2, "recordings_per_class": 1, "seconds": 0.2,
-                                   "seed": 0, "light": "bright", "domain": "egrasp"}
+                                   "seed": 0, "light": "bright", "domain": "egrasp",
+                                   "class_seed": None}
+    assert manifest["generator_version"] == SYNTH_VERSION and manifest["class_seed"] == 0
     classes = (tiny_dataset / "classes.txt").read_text().splitlines()
     assert classes == manifest["classes"] and len(classes) == 2
     assert len(manifest["recordings"]) == 2
@@ -40,6 +43,9 @@ def test_writes_aedat4_labels_classes_and_manifest(tiny_dataset):
         reader = dv.io.MonoCameraRecording(str(path))
         assert tuple(reader.getEventResolution()) == (346, 260)
         assert reader.getCameraName().startswith("DAVIS346_SYNTH")
+        # each file names the generator and its version
+        assert read_header(path).module == GENERATOR == f"evgrasp.synth {SYNTH_VERSION}"
+        assert set(rec["look"]) == {"illumination", "speed", "tilt_deg", "table", "distractors"}
         ts, xs, ys = [], [], []
         while reader.isRunning():
             batch = reader.getNextEventBatch()
@@ -94,6 +100,7 @@ def test_bad_input_is_one_line_error(tmp_path):
     assert_clean_error(run_cli("synth", tmp_path / "a", "--seconds", "0"), "--seconds")
     assert_clean_error(run_cli("synth", tmp_path / "a", "--light", "dark"), "--light")
     assert_clean_error(run_cli("synth", tmp_path / "a", "--jobs", "0"), "--jobs")
+    assert_clean_error(run_cli("synth", tmp_path / "a", "--class-seed", "-1"), "--class-seed")
     not_dir = tmp_path / "file"
     not_dir.write_text("x")
     assert_clean_error(run_cli("synth", not_dir, *TINY), str(not_dir), "not a directory")

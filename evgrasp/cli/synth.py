@@ -21,7 +21,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="recordings per class (default 4)")
     p.add_argument("--seconds", type=float, default=2.0, help="length of each recording "
                    "(default 2.0)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="random seed of the recordings: "
+                   "trajectories, light, table, tilt, distractors, sensor noise (default 0)")
+    p.add_argument("--class-seed", type=int, default=None, help="random seed of the object "
+                   "classes (default: --seed); keep it and change --seed for new recordings "
+                   "of the same classes")
     p.add_argument("--light", choices=("bright", "dim", "mixed"), default="bright",
                    help="scene light; mixed alternates bright and dim per class (default bright)")
     p.add_argument("--domain", choices=("egrasp", "neuro"), default="egrasp",
@@ -40,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
 
     opts = SynthOptions(classes=args.classes, recordings_per_class=args.recordings_per_class,
                         seconds=args.seconds, seed=args.seed, light=args.light,
-                        domain=args.domain)
+                        domain=args.domain, class_seed=args.class_seed)
     manifest = generate_dataset(args.out_dir, opts, jobs=args.jobs, force=args.force,
                                 progress=stderr_is_terminal() and not args.quiet)
     if not args.quiet:

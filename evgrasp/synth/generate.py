@@ -19,13 +19,17 @@ from evgrasp import __version__
 from evgrasp.errors import EvgraspError, FormatError
 from evgrasp.events import Events
 from evgrasp.synth.dvs import DvsParams, DvsSimulator
+from evgrasp.synth.look import Look, draw_look
 from evgrasp.synth.objects import DOMAINS, ObjectClass, make_class
 from evgrasp.synth.scene import SENSOR_SIZE, Scene, make_trajectory, project
 from evgrasp.utils import atomic_output
 
-#: bump when the same options would give different files
-SYNTH_VERSION = 1
+#: bump when the same options would give different files (2: per-recording looks, the
+#: class seed, the generator's name and version in each AEDAT 4.0 file)
+SYNTH_VERSION = 2
 CAMERA = "DAVIS346_SYNTH"
+#: the writing program each AEDAT 4.0 file names (its ``originalModuleName``)
+GENERATOR = f"evgrasp.synth {SYNTH_VERSION}"
 LIGHTS = ("bright", "dim", "mixed")
 MAX_CLASSES = 200
 FRAME_US = 1000          # rendering step; labels are written at every frame (1 kHz)
@@ -35,7 +39,12 @@ _DOMAIN_KEY = {"egrasp": 11, "neuro": 22}
 
 @dataclass(frozen=True)
 class SynthOptions:
-    """What a dataset is made of; ``seed`` and these options fix every byte of it."""
+    """What a dataset is made of; ``seed`` and these options fix every byte of it.
+
+    ``seed`` draws the recordings (trajectories, looks, sensor noise); ``class_seed`` (default:
+    ``seed``) draws the object classes, so new recordings of the same classes are
+    ``class_seed=S, seed=other``.
+    """
 
     classes: int = 10
     recordings_per_class: int = 4
@@ -43,6 +52,12 @@ class SynthOptions:
     seed: int = 0
     light: str = "bright"
     domain: str = "egrasp"
+    class_seed: int | None = None
+
+    @property
+    def classes_seed(self) -> int:
+        """The seed the classes are drawn from."""
+        return self.seed if self.class_seed is None else self.class_seed
 
     def check(self) -> None:
         """Raise :class:`EvgraspError` for options out of range."""
@@ -60,6 +75,8 @@ class SynthOptions:
                                f"got {self.domain!r}")
         if self.seed < 0:
             raise EvgraspError(f"--seed must be >= 0, got {self.seed}")
+        if self.class_seed is not None and self.class_seed < 0:
+            raise EvgraspError(f"--class-seed must be >= 0, got {self.class_seed}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -80,7 +97,7 @@ def plan(opts: SynthOptions) -> list[RecordingSpec]:
     """All recordings of a dataset, class by class; ``mixed`` light alternates bright/dim."""
     out = []
     for c in range(opts.classes):
-        name = make_class(c, opts.seed, opts.domain).name
+        name = make_class(c, opts.classes_seed, opts.domain).name
         for j in range(opts.recordings_per_class):
             light = opts.light if opts.light != "mixed" else ("bright", "dim")[j % 2]
             out.append(RecordingSpec(f"{name}_rec{j:03d}", c, name, j, light))
@@ -88,19 +105,28 @@ def plan(opts: SynthOptions) -> list[RecordingSpec]:
 
 
 def dvs_params(domain: str, light: str, rng: np.random.Generator) -> DvsParams:
-    """Sensor settings of one recording: thresholds drawn per recording, noise by light."""
+    """Sensor settings of one recording, drawn per recording: contrast thresholds and their
+    pixel-to-pixel spread, refractory period, background activity and hot pixels (more of
+    both in dim light, where the photoreceptor is also slower)."""
     dim = light == "dim"
     if domain == "egrasp":
-        th = rng.uniform(0.18, 0.28)
-        return DvsParams(threshold_on=th, threshold_off=th * rng.uniform(0.9, 1.1),
-                         refractory_us=200.0, lowpass_tau_us=3000.0 if dim else 0.0,
-                         background_hz=1.0 if dim else 0.2, hot_pixels=4 if dim else 2,
-                         hot_pixel_hz=150.0)
-    th = rng.uniform(0.24, 0.34)
-    return DvsParams(threshold_on=th, threshold_off=th * rng.uniform(0.85, 1.15),
-                     refractory_us=300.0, lowpass_tau_us=4000.0 if dim else 0.0,
-                     background_hz=2.0 if dim else 0.6, hot_pixels=40 if dim else 25,
-                     hot_pixel_hz=300.0)
+        th = rng.uniform(0.18, 0.3)
+        off = th * rng.uniform(0.85, 1.15)
+        refractory, hot = rng.uniform(100, 400), int(rng.integers(1, 6 if dim else 4))
+        ba = rng.uniform(0.05, 0.5) * (5.0 if dim else 1.0)
+        hot_hz = 150.0
+    else:
+        th = rng.uniform(0.22, 0.36)
+        off = th * rng.uniform(0.85, 1.15)
+        refractory, hot = rng.uniform(200, 500), int(rng.integers(25, 46) if dim
+                                                     else rng.integers(18, 36))
+        ba = rng.uniform(0.2, 1.2) * (3.0 if dim else 1.0)
+        hot_hz = 300.0
+    return DvsParams(threshold_on=th, threshold_off=off,
+                     threshold_spread=float(rng.uniform(0.02, 0.05)),
+                     refractory_us=float(refractory),
+                     lowpass_tau_us=float(rng.uniform(2000, 5000)) if dim else 0.0,
+                     background_hz=float(ba), hot_pixels=hot, hot_pixel_hz=hot_hz)
 
 
 class SynthRecording:
@@ -108,15 +134,17 @@ class SynthRecording:
 
     def __init__(self, opts: SynthOptions, spec: RecordingSpec, obj: ObjectClass | None = None):
         self.opts, self.spec = opts, spec
-        self.obj = obj or make_class(spec.class_id, opts.seed, opts.domain)
+        self.obj = obj or make_class(spec.class_id, opts.classes_seed, opts.domain)
         self.sensor_size = SENSOR_SIZE
         self.camera = CAMERA
         self.duration_us = int(round(opts.seconds * 1e6))
         ss = np.random.SeedSequence([opts.seed, _DOMAIN_KEY[opts.domain], spec.class_id,
                                      spec.index])
-        self._seeds = ss.spawn(3)  # trajectory, scene textures, sensor
+        self._seeds = ss.spawn(4)  # trajectory, scene textures, sensor, look
+        self.look: Look = draw_look(np.random.default_rng(self._seeds[3]), opts.domain,
+                                    spec.light)
         self.trajectory = make_trajectory(np.random.default_rng(self._seeds[0]), self.obj,
-                                          opts.domain, self.sensor_size)
+                                          opts.domain, self.sensor_size, self.look)
         n = -(-self.duration_us // FRAME_US)
         self.frame_times_us = np.minimum(np.arange(n + 1, dtype=np.int64) * FRAME_US,
                                          self.duration_us)
@@ -135,7 +163,7 @@ class SynthRecording:
     def chunks(self) -> Iterator[Events]:
         """The events in time order, one chunk per ``CHUNK_FRAMES`` frames."""
         scene = Scene(self.obj, self.trajectory, np.random.default_rng(self._seeds[1]),
-                      self.opts.domain, self.spec.light, self.sensor_size)
+                      self.look, self.sensor_size)
         rng = np.random.default_rng(self._seeds[2])
         params = dvs_params(self.opts.domain, self.spec.light, rng)
         h = self.trajectory.homographies(self.frame_times_us * 1e-6)
@@ -164,11 +192,16 @@ def write_one(out_dir: str | Path, opts: SynthOptions, spec: RecordingSpec) -> d
     out_dir = Path(out_dir)
     rec = SynthRecording(opts, spec)
     events_path, labels_path = out_dir / f"{spec.name}.aedat4", out_dir / f"{spec.name}.csv"
-    count = write_recording(events_path, rec.chunks(), rec.sensor_size, rec.camera, force=True)
+    count = write_recording(events_path, rec.chunks(), rec.sensor_size, rec.camera, force=True,
+                            module=GENERATOR)
     with atomic_output(labels_path, force=True) as tmp:
         write_labels_csv(tmp, *rec.labels())
     return {"name": spec.name, "events_file": events_path.name, "labels_file": labels_path.name,
             "class": spec.class_name, "class_id": spec.class_id, "light": spec.light,
+            "look": {"illumination": round(rec.look.illumination, 4),
+                     "speed": round(rec.look.speed, 3),
+                     "tilt_deg": round(float(np.degrees(rec.look.tilt)), 2),
+                     "table": rec.look.table, "distractors": rec.look.distractors},
             "seconds": opts.seconds, "events": int(count),
             "events_per_second": round(count / opts.seconds, 1),
             "grasps": len(rec.obj.grasps)}
@@ -184,6 +217,7 @@ def _write_one_args(args: tuple) -> dict:
 def _manifest(opts: SynthOptions, classes: list[str], entries: dict[str, dict],
               order: list[str], complete: bool) -> dict:
     return {"generator": "evgrasp.synth", "generator_version": SYNTH_VERSION,
+            "class_seed": opts.classes_seed,
             "evgrasp_version": __version__, "seed": opts.seed, "options": opts.to_dict(),
             "sensor_size": list(SENSOR_SIZE), "camera": CAMERA, "label_rate_hz": 1e6 / FRAME_US,
             "classes": classes, "complete": complete,

@@ -259,3 +259,41 @@ def make_class(i: int, seed: int, domain: str) -> ObjectClass:
 def make_classes(n: int, seed: int, domain: str) -> list[ObjectClass]:
     """The first ``n`` classes of ``domain`` for ``seed``."""
     return [make_class(i, seed, domain) for i in range(n)]
+
+
+DISTRACTOR_FAMILIES = ("box", "disc", "stick", "pebble")
+#: smaller than the smallest class of either domain (about 33 world units)
+MAX_DISTRACTOR_RADIUS = 28.0
+
+
+@dataclass(frozen=True)
+class Distractor:
+    """Something else on the table: not a class, never grasped (world units, own centre)."""
+
+    family: str
+    primitives: list[tuple[np.ndarray, int]]
+    reflectance: float
+    radius: float
+
+
+def make_distractor(rng: np.random.Generator) -> Distractor:
+    """A small generic object (box, disc, pen-like stick or pebble), smaller than any class
+    (its radius is at most :data:`MAX_DISTRACTOR_RADIUS`)."""
+    family = str(rng.choice(DISTRACTOR_FAMILIES))
+    size = 1.0
+    ang = rng.uniform(0, np.pi)
+    if family == "box":
+        poly = _rect(0, 0, 2 * size, 2 * size * rng.uniform(0.4, 1.0))
+    elif family == "disc":
+        poly = _superellipse(size, size, 2.0)
+    elif family == "stick":
+        poly = _rect(0, 0, 2 * size, rng.uniform(0.08, 0.2))
+    else:
+        coef = rng.normal(0, 0.1, (3, 2))
+        poly = _radial(lambda p: size * (1 + sum(c0 * np.cos((i + 2) * p) + c1 * np.sin((i + 2) * p)
+                                                 for i, (c0, c1) in enumerate(coef))))
+    rot = np.array([[np.cos(ang), -np.sin(ang)], [np.sin(ang), np.cos(ang)]])
+    poly = poly @ rot.T
+    radius = rng.uniform(8.0, MAX_DISTRACTOR_RADIUS)
+    poly *= radius / np.hypot(poly[:, 0], poly[:, 1]).max()
+    return Distractor(family, [(poly, 1)], float(rng.uniform(0.05, 0.9)), float(radius))
