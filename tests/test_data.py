@@ -224,7 +224,9 @@ def test_holdout_gives_the_image_wise_figure_of_a_recording_split(tmp_path):
     assert sorted(np.concatenate([train, held]).tolist()) == plain.splits["train"].tolist()
     for g in np.unique(dm.labels.group[plain.splits["train"]]):
         n = int((dm.labels.group[plain.splits["train"]] == g).sum())
-        assert int((dm.labels.group[held] == g).sum()) == round(0.2 * n)
+        assert int((dm.labels.group[held] == g).sum()) in (int(0.2 * n), int(0.2 * n) + 1)
+    n_train = len(plain.splits["train"])
+    assert abs(len(held) - 0.2 * n_train) <= 0.1 * n_train
     assert np.array_equal(dm.splits["test"], plain.splits["test"])
     assert np.array_equal(held, GraspDataModule([str(path)], **kw).splits["holdout"])
     assert "recording-wise" in dm.protocol
@@ -242,3 +244,15 @@ def test_holdout_gives_the_image_wise_figure_of_a_recording_split(tmp_path):
 def test_holdout_options_are_checked(toy, kw, message):
     with pytest.raises(EvgraspError, match=message):
         GraspDataModule([str(toy)], num_workers=0, **kw)
+
+
+def test_holdout_of_short_recordings_rounds_at_random_in_proportion(tmp_path):
+    path = tmp_path / "short.h5"
+    write_toy_frames(path, n_frames=200, classes=("cup", "pen", "box", "mug"), n_unlabelled=0,
+                     n_recordings=40, class_per_recording=True)  # 5 frames each
+    dm = GraspDataModule([str(path)], split="recording", holdout_fraction=0.1, num_workers=0)
+    per_rec = np.bincount(dm.labels.group[dm.splits["holdout"]])
+    assert set(per_rec.tolist()) <= {0, 1}
+    n_train_recs = len(np.unique(dm.labels.group[np.concatenate([dm.splits["train"],
+                                                                  dm.splits["holdout"]])]))
+    assert 0.2 * n_train_recs <= len(dm.splits["holdout"]) <= 0.8 * n_train_recs

@@ -19,6 +19,7 @@ from evgrasp.data.dataset import (
     merged_classes,
     open_metas,
 )
+from evgrasp.data.reencode import EpochReencoder, EventAugment
 from evgrasp.data.transforms import Transform
 from evgrasp.errors import EvgraspError
 
@@ -130,12 +131,15 @@ def holdout_split(train: np.ndarray, group: np.ndarray, fraction: float,
                   seed: int) -> tuple[np.ndarray, np.ndarray]:
     """(train, holdout): ``fraction`` of the frames of every training recording, drawn at random
     (seeded), held out of training. Tested on, they give the image-wise figure of a model
-    trained on a recording-wise split: one training run, both protocols."""
+    trained on a recording-wise split: one training run, both protocols. Where ``fraction``
+    of a recording is not a whole number of frames, it is rounded up or down at random, in
+    proportion (short recordings: 0.1 of 5 frames holds one frame out of every other one)."""
     rng = np.random.default_rng([seed, 1])
     held = []
     for g in np.unique(group[train]):
         members = train[group[train] == g]
-        k = int(round(fraction * len(members)))
+        share = fraction * len(members)
+        k = int(np.floor(share)) + int(rng.random() < share - np.floor(share))
         held.append(rng.choice(members, size=k, replace=False))
     holdout = np.sort(np.concatenate(held)) if held else np.zeros(0, np.int64)
     return np.setdiff1d(train, holdout), holdout
@@ -155,7 +159,11 @@ class GraspDataModule(pl.LightningDataModule):
     :data:`CACHE_AUTO_BYTES` at the input size, and reads HDF5 per item otherwise.
 
     ``holdout_fraction`` holds that share of every training recording's frames out of training
-    (split ``holdout``); ``test_on="holdout"`` tests on them instead of the test split. With
+    (split ``holdout``); ``test_on="holdout"`` tests on them instead of the test split.
+    ``reencode`` (an :class:`~evgrasp.data.reencode.EventAugment`) encodes the training frames
+    anew from their recordings every epoch (found by the paths the frames file stores, or by
+    name in ``events_dir``), with random window offsets and lengths, time scaling and event
+    drop-out; validation and test frames stay the file's. With
     ``split="recording"`` one training run then gives both protocols: the test split's figures
     (recordings never seen) and the holdout's (the paper's image-wise protocol).
     """
@@ -165,7 +173,8 @@ class GraspDataModule(pl.LightningDataModule):
                  seed: int = 0, batch_size: int = 16, num_workers: int = 2, augment: bool = False,
                  flip_p: float = 0.5, max_shift: float = 0.1, cache: bool | None = None,
                  holdout_fraction: float = 0.0, test_on: TestOn = "test",
-                 transform: Transform | None = None):
+                 transform: Transform | None = None, reencode: EventAugment | None = None,
+                 events_dir: str | None = None):
         super().__init__()
         self.frames = [str(p) for p in ([frames] if isinstance(frames, str) else frames)]
         self.input_size = (int(input_size[0]), int(input_size[1]))
@@ -196,6 +205,13 @@ class GraspDataModule(pl.LightningDataModule):
             self.splits["train"], self.splits["holdout"] = holdout_split(
                 self.splits["train"], self.labels.group, holdout_fraction, self.seed)
         self.cache = cache
+        self.reencode, self.events_dir = reencode, events_dir
+        self._reencoder: EpochReencoder | None = None
+        if reencode is not None:  # finds every recording and labels file now, not mid-training
+            train = self.labels.subset(self.splits["train"])
+            self._reencoder = EpochReencoder(self.frames, train.file, train.frame,
+                                             self.input_size, reencode, events_dir,
+                                             max_rects=train.rects.shape[1])
         self.datasets: dict[str, FramesDataset] = {}
         self._images: dict[tuple[str, tuple[int, int]], Any] = {}
 
@@ -210,11 +226,14 @@ class GraspDataModule(pl.LightningDataModule):
                     self._images[key] = load_images(self.frames, labels, self.input_size)
                 images = self._images[key]
             train = name == "train"
+            reencoder = self._reencoder if train else None
+            if reencoder is not None:
+                reencoder.input_size = self.input_size
             self.datasets[name] = FramesDataset(
                 self.frames, labels, self.input_size,
                 augment=self.augment and train, flip_p=self.flip_p, max_shift=self.max_shift,
                 seed=self.seed, images=images, transform=self.transform if train else None,
-                channels=self.channels, sensor_size=self.sensor_size)
+                channels=self.channels, sensor_size=self.sensor_size, reencoder=reencoder)
         return self.datasets[name]
 
     @property

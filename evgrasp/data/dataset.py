@@ -148,14 +148,16 @@ class FramesDataset(Dataset):
                  max_shift: float = 0.1, seed: int = 0, images: np.ndarray | None = None,
                  transform: Transform | None = None,
                  channels: Sequence[str] = ("frequency", "sae", "lif"),
-                 sensor_size: Sequence[int] = (346, 260)):
+                 sensor_size: Sequence[int] = (346, 260), reencoder: Any = None):
         self.paths = [str(Path(p)) for p in paths]
         self.labels = labels
         self.input_size = (int(input_size[0]), int(input_size[1]))
         if transform is None and augment:
             transform = default_augmentation(hflip_p=float(flip_p), translate=float(max_shift))
         self.transform = transform
-        self.augment = transform is not None
+        self.reencoder = reencoder
+        self._epoch_data: tuple[int, tuple] | None = None
+        self.augment = transform is not None or reencoder is not None
         self.seed = int(seed)
         self.channels = tuple(str(c) for c in channels)
         w, h = int(sensor_size[0]), int(sensor_size[1])
@@ -176,6 +178,7 @@ class FramesDataset(Dataset):
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
         state["_handles"], state["_pid"] = {}, None  # never send an open handle to another process
+        state["_epoch_data"] = None
         return state
 
     def _frames(self, file_index: int) -> h5py.Dataset:
@@ -201,12 +204,20 @@ class FramesDataset(Dataset):
 
     def __getitem__(self, key: int | tuple[int, int]) -> dict[str, torch.Tensor]:
         epoch, i = (int(key[0]), int(key[1])) if isinstance(key, (tuple, list)) else (0, int(key))
-        img = self.read_frame(i)
         boxes = self.labels.boxes[i]
+        rects = None if self.labels.rects is None else self.labels.rects[i]
+        if self.reencoder is not None:
+            if self._epoch_data is None or self._epoch_data[0] != epoch:
+                self._epoch_data = (epoch, self.reencoder.epoch(self.seed, epoch))
+            images, moved, ok = self._epoch_data[1]
+        if self.reencoder is not None and ok[i]:
+            img, rects = images[i], moved[i]
+            boxes = boxes_of(rects)
+        else:
+            img = self.read_frame(i)
         if self.transform is not None:
             rng = np.random.default_rng([self.seed, epoch, i])
-            frame = self.transform(Frame(img, self.labels.rects[i], self.channels,
-                                         self.pixel_aspect), rng)
+            frame = self.transform(Frame(img, rects, self.channels, self.pixel_aspect), rng)
             img, boxes = frame.image, boxes_of(frame.rects)
         image = torch.from_numpy(np.ascontiguousarray(img)).float().div_(255.0)
         return {"image": image, "class_id": torch.tensor(self.labels.class_id[i]),
