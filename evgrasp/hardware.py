@@ -167,14 +167,16 @@ def resolve_training_precision(requested: str | int | None, accelerator: str,
 
 
 def resolve_inference(runtime: str | None, precision: str | None, model_is_onnx: bool,
-                      cpu: CpuInfo, have_openvino: bool = False) -> tuple[Choice, Choice]:
+                      cpu: CpuInfo, have_openvino: bool = False,
+                      have_onnxruntime: bool = False) -> tuple[Choice, Choice]:
     """(runtime, precision) for ``predict`` / ``stream`` on the CPU; ``auto`` or None picks.
 
     The measured order (BENCHMARKS.md, 224 x 224, batch 1): on CPUs with bf16 units OpenVINO
     bf16 is fastest (3.7-4.9 ms on the AMX Xeon, PyTorch bf16 9.3, ONNX Runtime fp32 9.9); on
     CPUs without them ONNX Runtime fp32 (31.7 ms on an AVX2 EPYC) is ahead of PyTorch fp32
-    (36.3 ms), OpenVINO fp32 (55.8 ms) and every bf16 path (emulated). ONNX Runtime needs an
-    exported model, so there a checkpoint runs with PyTorch fp32.
+    (36.3 ms), OpenVINO fp32 (55.8 ms) and every bf16 path (emulated), so there a checkpoint
+    is exported to ONNX in memory when ONNX Runtime (``have_onnxruntime``: it and ``onnx``) is
+    installed, and runs with PyTorch fp32 otherwise.
     """
     runtime = None if runtime == "auto" else runtime
     precision = None if precision == "auto" else precision
@@ -185,6 +187,9 @@ def resolve_inference(runtime: str | None, precision: str | None, model_is_onnx:
     elif model_is_onnx:
         rt = Choice("onnxruntime", "auto: an exported model on a CPU without bf16 units"
                     if not cpu.native_bf16 else "auto: an exported model")
+    elif have_onnxruntime and not cpu.native_bf16 and precision in (None, "fp32"):
+        rt = Choice("onnxruntime", "auto: the fastest fp32 path on a CPU without bf16 units; "
+                    "the checkpoint is exported to ONNX in memory")
     else:
         rt = Choice("torch", "auto: a checkpoint")
     if precision is not None:

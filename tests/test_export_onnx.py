@@ -58,6 +58,23 @@ def test_onnx_runtime_agrees_with_pytorch_on_real_frames(exported, infer_data):
     assert onx.backend.threads >= 1
 
 
+def test_onnx_runtime_runs_a_checkpoint_exported_in_memory(infer_data, tmp_path):
+    """``--runtime onnxruntime`` on a ``.ckpt``: the same graph as ``evgrasp export``, no file."""
+    with h5py.File(infer_data["frames"]) as f:
+        frames = f["frames"][:]
+    ref = Predictor.from_checkpoint(infer_data["ckpt"]).predict_frames(frames, batch_size=7)
+    before = set(infer_data["ckpt"].parent.iterdir())
+    onx = Predictor.from_checkpoint(infer_data["ckpt"], runtime="onnxruntime")
+    assert onx.backend.name == "onnxruntime" and set(infer_data["ckpt"].parent.iterdir()) == before
+    got = onx.predict_frames(frames, batch_size=5)
+    np.testing.assert_array_equal(got.class_id, ref.class_id)
+    np.testing.assert_allclose(got.prob, ref.prob, atol=TOLERANCE)
+    np.testing.assert_allclose(got.box / 346, ref.box / 346, atol=TOLERANCE)
+    proc = run_cli("predict", infer_data["ckpt"], infer_data["frames"], "--runtime",
+                   "onnxruntime", "--out", tmp_path / "p.csv", check=True)
+    assert "runtime onnxruntime" in proc.stderr
+
+
 def test_predict_takes_the_onnx_file(exported, infer_data):
     proc = run_cli("predict", exported, infer_data["frames"], "--quiet", check=True)
     assert len(proc.stdout.splitlines()) == 27 and proc.stderr == ""

@@ -106,19 +106,23 @@ def test_this_machine_is_described():
     assert info.cores >= 1 and info.model and info.describe()
 
 
-@pytest.mark.parametrize(("cpu", "onnx", "openvino", "expected"), [
-    (XEON_AMX, False, True, ("openvino", "bf16")),
-    (XEON_AMX, True, True, ("openvino", "bf16")),
-    (XEON_AMX, False, False, ("torch", "bf16")),
-    (XEON_AMX, True, False, ("onnxruntime", "fp32")),
-    (EPYC_AVX2, False, True, ("torch", "fp32")),
-    (EPYC_AVX2, True, True, ("onnxruntime", "fp32")),
-    (UNKNOWN, False, True, ("torch", "fp32")),
-    (UNKNOWN, True, False, ("onnxruntime", "fp32")),
+@pytest.mark.parametrize(("cpu", "onnx", "openvino", "ort", "expected"), [
+    (XEON_AMX, False, True, True, ("openvino", "bf16")),
+    (XEON_AMX, True, True, True, ("openvino", "bf16")),
+    (XEON_AMX, False, False, True, ("torch", "bf16")),
+    (XEON_AMX, True, False, True, ("onnxruntime", "fp32")),
+    # a checkpoint without bf16 units: exported in memory when ONNX Runtime is there
+    (EPYC_AVX2, False, True, True, ("onnxruntime", "fp32")),
+    (EPYC_AVX2, False, True, False, ("torch", "fp32")),
+    (EPYC_AVX2, True, True, True, ("onnxruntime", "fp32")),
+    (UNKNOWN, False, True, True, ("onnxruntime", "fp32")),
+    (UNKNOWN, False, True, False, ("torch", "fp32")),
+    (UNKNOWN, True, False, False, ("onnxruntime", "fp32")),
 ])
-def test_inference_auto(cpu, onnx, openvino, expected):
+def test_inference_auto(cpu, onnx, openvino, ort, expected):
     for runtime, precision in ((None, None), ("auto", "auto")):
-        rt, prec = resolve_inference(runtime, precision, onnx, cpu, have_openvino=openvino)
+        rt, prec = resolve_inference(runtime, precision, onnx, cpu, have_openvino=openvino,
+                                     have_onnxruntime=ort)
         assert (rt.value, prec.value) == expected
         assert rt.reason.startswith("auto") and prec.reason.startswith("auto")
 
@@ -130,8 +134,11 @@ def test_inference_explicit_choices_are_kept():
     # an explicit precision steers auto's runtime: fp32 on an AMX CPU is not OpenVINO's bf16
     rt, prec = resolve_inference(None, "fp32", True, XEON_AMX, have_openvino=True)
     assert (rt.value, prec.value) == ("onnxruntime", "fp32")
-    rt, prec = resolve_inference("torch", None, False, EPYC_AVX2)
+    rt, prec = resolve_inference("torch", None, False, EPYC_AVX2, have_onnxruntime=True)
     assert (rt.value, prec.value) == ("torch", "fp32")
+    # bf16 asked for on a checkpoint: not ONNX Runtime, which runs fp32 only
+    rt, prec = resolve_inference(None, "bf16", False, EPYC_AVX2, have_onnxruntime=True)
+    assert (rt.value, prec.value) == ("torch", "bf16")
 
 
 def _precisions(node):

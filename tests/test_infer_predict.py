@@ -99,7 +99,9 @@ def test_cli_predict_frames_file(infer_data, tmp_path):
     assert "26 windows predicted; 25 labelled: accuracy" in proc.stderr
     # runtime and precision default to auto, and the choice is printed with its reason
     rt, prec = resolve_inference("auto", "auto", False, cpu_info(),
-                                 importlib.util.find_spec("openvino") is not None)
+                                 importlib.util.find_spec("openvino") is not None,
+                                 all(importlib.util.find_spec(m) is not None
+                                     for m in ("onnxruntime", "onnx")))
     assert (f"evgrasp: runtime {rt.value} ({rt.reason}), precision {prec.value} ({prec.reason})"
             in proc.stderr), proc.stderr
     rows = _rows(out)

@@ -96,7 +96,8 @@ def test_a_checkpoint_runs_with_openvino_converted_in_memory(infer_data, frames,
 
 def test_runtime_and_model_kind_must_fit(exported, infer_data):
     assert_clean_error(run_cli("predict", infer_data["ckpt"], infer_data["frames"],
-                               "--runtime", "onnxruntime"), "export the checkpoint first")
+                               "--runtime", "onnxruntime", "--precision", "bf16"),
+                       "ONNX Runtime runs fp32 only")
     assert_clean_error(run_cli("predict", exported, infer_data["frames"], "--precision", "bf16",
                                "--runtime", "onnxruntime"),
                        "ONNX Runtime runs fp32 only", "--runtime openvino")

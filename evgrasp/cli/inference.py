@@ -86,10 +86,11 @@ def _model_options(parser: argparse.ArgumentParser) -> None:
                         help="accept a sensor other than the model's training sensor (resized)")
     parser.add_argument("--runtime", choices=("auto", "torch", "onnxruntime", "openvino"),
                         default="auto",
-                        help="what runs MODEL: torch (.ckpt), onnxruntime (.onnx), openvino "
-                             "(either, needs evgrasp[openvino]); default auto: the fastest on "
-                             "this CPU (openvino on CPUs with bf16 units, else onnxruntime for "
-                             ".onnx and torch for .ckpt)")
+                        help="what runs MODEL: torch (.ckpt), onnxruntime (.onnx, or a .ckpt "
+                             "exported in memory: 2-3 s at start), openvino (either, needs "
+                             "evgrasp[openvino]); default auto: the fastest on this CPU "
+                             "(openvino on CPUs with bf16 units, else onnxruntime when "
+                             "installed, else torch)")
     parser.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
                         help="fp32 or bf16 for torch and openvino; default auto: bf16 where the "
                              "CPU has bf16 units (AMX / AVX512-BF16), else fp32")

@@ -33,28 +33,59 @@ INT8_TOLERANCE = 2e-2
 QUANTIZATION_KEY = "evgrasp_quantization"
 
 
-def _export_proto(net: nn.Module, example: torch.Tensor, opset: int | None):
-    """The ONNX ModelProto of ``net``: torch.export-based exporter, TorchScript one as fallback."""
+def _export_proto(net: nn.Module, example: torch.Tensor, opset: int | None,
+                  quick: bool = False):
+    """The ONNX ModelProto of ``net``: the torch.export-based exporter with the TorchScript one
+    as fallback, or, ``quick``, the other way round (the TorchScript exporter took 1.7 s for
+    CSA-AIncepNet at 64 x 64 on an AVX2 EPYC where the torch.export one took 10 s)."""
     kwargs = dict(input_names=[INPUT_NAME], output_names=list(OUTPUT_NAMES))
     if opset is not None:
         kwargs["opset_version"] = opset
+
+    def new():
+        batch = torch.export.Dim("batch", min=1, max=4096)
+        return torch.onnx.export(net, (example,), dynamo=True, verbose=False,
+                                 dynamic_shapes=({0: batch},), **kwargs).model_proto
+
+    def old():
+        import onnx
+
+        buf = io.BytesIO()
+        torch.onnx.export(net, (example,), buf, dynamo=False,
+                          dynamic_axes={INPUT_NAME: {0: "batch"}, "logits": {0: "batch"},
+                                        "box": {0: "batch"}}, **kwargs)
+        return onnx.load_from_string(buf.getvalue())
+
+    first, second = (old, new) if quick else (new, old)
     quiet = contextlib.redirect_stdout(io.StringIO())
     logging.getLogger("torch.onnx").setLevel(logging.ERROR)
     with quiet, warnings.catch_warnings():
         warnings.simplefilter("ignore")
         try:
-            batch = torch.export.Dim("batch", min=1, max=4096)
-            program = torch.onnx.export(net, (example,), dynamo=True, verbose=False,
-                                        dynamic_shapes=({0: batch},), **kwargs)
-            return program.model_proto
-        except Exception:  # noqa: BLE001 - any failure of the new exporter: try the old one
-            import onnx
+            return first()
+        except Exception:  # noqa: BLE001 - any failure of one exporter: try the other
+            return second()
 
-            buf = io.BytesIO()
-            torch.onnx.export(net, (example,), buf, dynamo=False,
-                              dynamic_axes={INPUT_NAME: {0: "batch"}, "logits": {0: "batch"},
-                                            "box": {0: "batch"}}, **kwargs)
-            return onnx.load_from_string(buf.getvalue())
+
+def onnx_model_bytes(spec: ModelSpec, net: nn.Module, name: str = "checkpoint") -> bytes:
+    """``net`` as a serialised ONNX model with its metadata, in memory (for ONNX Runtime on a
+    checkpoint: ``predict --runtime onnxruntime model.ckpt``); checked against PyTorch."""
+    try:
+        import onnx  # noqa: F401 - the exporters need it
+    except ImportError:
+        raise EvgraspError("ONNX Runtime on a checkpoint needs the 'onnx' package: pip "
+                           "install 'evgrasp[deploy]' (or --runtime torch)") from None
+    net = net.eval().float()
+    proto = _export_proto(net, torch.rand(2, spec.in_channels, *spec.input_size), None,
+                          quick=True)
+    _set_metadata(proto, spec.to_metadata())
+    proto.producer_name = "evgrasp"
+    model = proto.SerializeToString()
+    diffs = compare_with_torch(model, net, spec)
+    if max(diffs.values()) > TOLERANCE:
+        raise EvgraspError(f"{name}: ONNX outputs differ from PyTorch by "
+                           f"{max(diffs.values()):.2e} (> {TOLERANCE:g}); use --runtime torch")
+    return model
 
 
 def export_onnx(spec: ModelSpec, net: nn.Module, path: str | os.PathLike, force: bool = False,
@@ -126,9 +157,10 @@ def _set_metadata(proto, meta: dict[str, str]) -> None:
         entry.key, entry.value = key, value
 
 
-def compare_with_torch(onnx_path: str | os.PathLike, net: nn.Module, spec: ModelSpec,
+def compare_with_torch(onnx_path: str | os.PathLike | bytes, net: nn.Module, spec: ModelSpec,
                        batch: int = 3, seed: int = 0) -> dict[str, float]:
-    """Max |ONNX Runtime - PyTorch| of class probabilities and normalised box on random frames."""
+    """Max |ONNX Runtime - PyTorch| of class probabilities and normalised box on random frames
+    (``onnx_path``: a file or a serialised model)."""
     from evgrasp.inference.onnx_runtime import OnnxBackend, softmax
 
     rng = np.random.default_rng(seed)

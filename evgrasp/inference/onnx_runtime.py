@@ -58,16 +58,18 @@ class OnnxBackend:
     """An ONNX Runtime session over an exported grasp model; ``backend(x) -> (logits, box)``.
 
     ``threads`` is the intra-op thread count (default: the usable cores); inter-op parallelism
-    is off, since the graph is a single chain.
+    is off, since the graph is a single chain. ``path`` may be a serialised model in memory
+    (``name`` then stands for it in messages).
     """
 
     name = "onnxruntime"
 
-    def __init__(self, path: str | os.PathLike, threads: int | None = None,
-                 spec: ModelSpec | None = None):
+    def __init__(self, path: str | os.PathLike | bytes, threads: int | None = None,
+                 spec: ModelSpec | None = None, name: str = "model.onnx"):
         ort = _ort()
-        path = Path(path)
-        if not path.is_file():
+        model = path if isinstance(path, bytes) else None
+        path = Path(name) if model is not None else Path(path)
+        if model is None and not path.is_file():
             raise EvgraspError(f"{path}: no such ONNX model")
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = int(threads or usable_cores())
@@ -76,8 +78,8 @@ class OnnxBackend:
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         opts.log_severity_level = 3
         try:
-            self.session = ort.InferenceSession(os.fspath(path), opts,
-                                                providers=["CPUExecutionProvider"])
+            self.session = ort.InferenceSession(model if model is not None else os.fspath(path),
+                                                opts, providers=["CPUExecutionProvider"])
         except Exception as exc:  # noqa: BLE001 - ORT raises its own exception types
             raise unreadable_model(path, exc) from None
         meta = self.session.get_modelmeta().custom_metadata_map

@@ -157,8 +157,8 @@ class Predictor:
         """Load a Lightning ``.ckpt`` (safely, see :mod:`.checkpoint`) or an exported ``.onnx``.
 
         ``runtime``: ``"torch"`` (the default for a ``.ckpt``), ``"onnxruntime"`` (the default for
-        a ``.onnx``; exported models only) or ``"openvino"`` (either; a checkpoint's network is
-        converted in memory). ``precision`` is fp32 or bf16 for PyTorch and OpenVINO; ONNX
+        a ``.onnx``; a checkpoint's network is exported in memory, 2-3 s at start) or
+        ``"openvino"`` (either; a checkpoint's network is converted in memory). ``precision`` is fp32 or bf16 for PyTorch and OpenVINO; ONNX
         Runtime runs fp32 only. ``"auto"`` for either picks the fastest this CPU has
         (:func:`evgrasp.hardware.resolve_inference`); :attr:`choice` says what was picked and why.
         """
@@ -171,7 +171,10 @@ class Predictor:
             from evgrasp.hardware import cpu_info, resolve_inference
 
             have_openvino = importlib.util.find_spec("openvino") is not None
-            rt, prec = resolve_inference(runtime, precision, is_onnx, cpu_info(), have_openvino)
+            have_ort = all(importlib.util.find_spec(m) is not None
+                           for m in ("onnxruntime", "onnx"))
+            rt, prec = resolve_inference(runtime, precision, is_onnx, cpu_info(), have_openvino,
+                                         have_ort)
             runtime, precision = rt.value, prec.value
             choice = f"runtime {runtime} ({rt.reason}), precision {precision} ({prec.reason})"
         runtime = runtime or ("onnxruntime" if is_onnx else "torch")
@@ -188,16 +191,21 @@ class Predictor:
         if is_onnx and runtime == "torch":
             raise EvgraspError(f"{path}: an ONNX model runs with onnxruntime or openvino, "
                                "not torch")
-        if not is_onnx and runtime == "onnxruntime":
-            raise EvgraspError(f"{path}: ONNX Runtime runs exported models; export the "
-                               f"checkpoint first (evgrasp export {path} model.onnx)")
         if runtime == "onnxruntime":
             if precision != "fp32":
                 raise EvgraspError(f"{path}: ONNX Runtime runs fp32 only (for bf16 use "
                                    "--runtime openvino)")
             from evgrasp.inference.onnx_runtime import OnnxBackend
 
-            backend = OnnxBackend(path, threads=threads)
+            if is_onnx:
+                backend = OnnxBackend(path, threads=threads)
+            else:  # the checkpoint's network, exported in memory
+                from evgrasp.inference.checkpoint import load_checkpoint
+                from evgrasp.inference.onnx_export import onnx_model_bytes
+
+                spec, net = load_checkpoint(path)
+                backend = OnnxBackend(onnx_model_bytes(spec, net, str(path)), threads=threads,
+                                      spec=spec, name=str(path))
             return cls(backend.spec, backend, str(path), resize_sensor)
         if runtime == "openvino" and is_onnx:
             from evgrasp.inference.openvino_runtime import OpenVinoBackend
