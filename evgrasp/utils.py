@@ -16,12 +16,83 @@ from evgrasp.errors import EvgraspError
 T = TypeVar("T")
 
 
+#: the temporary name of an output being written: ``.NAME.PID.N.partial`` beside it (N counts
+#: this process's temporaries, so that two writers in one process never share one)
+PARTIAL_SUFFIX = ".partial"
+_partial_count = iter(range(1 << 62))
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's live process
+        return True
+    return True
+
+
+def remove_stale_partials(path: Path) -> list[Path]:
+    """Remove the temporaries of ``path`` left by processes that no longer exist (killed, power
+    lost); a temporary of a live process is left alone. Returns what was removed."""
+    removed = []
+    prefix = f".{path.name}."
+    try:
+        entries = list(path.parent.iterdir())
+    except OSError:
+        return removed
+    for entry in entries:
+        name = entry.name
+        if not (name.startswith(prefix) and name.endswith(PARTIAL_SUFFIX)):
+            continue
+        pid = name[len(prefix):-len(PARTIAL_SUFFIX)].split(".")[0]
+        if not pid.isdigit() or int(pid) == os.getpid() or _pid_alive(int(pid)):
+            continue
+        with contextlib.suppress(OSError):
+            if entry.is_dir() and not entry.is_symlink():
+                import shutil
+
+                shutil.rmtree(entry)
+            else:
+                entry.unlink()
+            removed.append(entry)
+            print(f"evgrasp: removed {entry}, left by process {pid} that no longer runs",
+                  file=sys.stderr)
+    return removed
+
+
+def _publish(tmp: Path, path: Path, force: bool) -> None:
+    """Rename ``tmp`` to ``path``; without ``force`` never over a ``path`` that appeared while
+    ``tmp`` was written (a hard link fails if the name exists; directories, and file systems
+    without hard links, check just before the rename)."""
+    if force:
+        os.replace(tmp, path)
+        return
+    exists = EvgraspError(f"{path}: already exists (made by another run while this one was "
+                          "writing; use --force to overwrite)")
+    if not tmp.is_dir():
+        try:
+            os.link(tmp, path)
+        except FileExistsError:
+            raise exists from None
+        except OSError:  # no hard links here (some network and FAT file systems)
+            pass
+        else:
+            tmp.unlink()
+            return
+    if path.exists() or path.is_symlink():
+        raise exists
+    os.rename(tmp, path)
+
+
 @contextlib.contextmanager
 def atomic_output(path: str | os.PathLike, force: bool = False) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it to ``path`` only if the block succeeds.
 
-    An interrupted or failed write leaves neither ``path`` nor the temporary file behind.
-    Without ``force`` an existing ``path`` is refused with an :class:`EvgraspError`.
+    An interrupted or failed write leaves neither ``path`` nor the temporary file behind;
+    temporaries of ``path`` left by killed processes are removed first (with a note). Without
+    ``force`` an existing ``path`` is refused with an :class:`EvgraspError`, and so is one that
+    another run publishes while this one writes: a finished result is never replaced silently.
     """
     path = Path(path)
     if path.exists() and not force:
@@ -32,13 +103,14 @@ def atomic_output(path: str | os.PathLike, force: bool = False) -> Iterator[Path
         why = ("a file is in the way" if isinstance(exc, FileExistsError | NotADirectoryError)
                else exc.strerror or str(exc))
         raise EvgraspError(f"{path}: cannot create the folder {path.parent} ({why})") from None
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.partial")
+    remove_stale_partials(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{next(_partial_count)}{PARTIAL_SUFFIX}")
     try:
         yield tmp
-        os.replace(tmp, path)
+        _publish(tmp, path, force)
     finally:
-        if tmp.exists():
-            if tmp.is_dir():
+        if tmp.exists() or tmp.is_symlink():
+            if tmp.is_dir() and not tmp.is_symlink():
                 import shutil
 
                 shutil.rmtree(tmp, ignore_errors=True)

@@ -13,6 +13,7 @@ import gc
 import importlib
 import os
 import sys
+import threading
 from collections.abc import Sequence
 
 from evgrasp import __version__
@@ -124,6 +125,28 @@ def _start_up() -> None:
             gc.enable()
 
 
+class Stopped(KeyboardInterrupt):
+    """SIGTERM or SIGHUP, raised where the main thread is, so that every ``finally`` (the
+    temporaries of :func:`evgrasp.utils.atomic_output`) runs as for Ctrl-C."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _stop_on_signals() -> None:
+    """Turn SIGTERM and SIGHUP (schedulers, closed terminals) into :class:`Stopped`."""
+    import signal
+
+    def stop(signum, frame):
+        raise Stopped(signum)
+
+    for name in ("SIGTERM", "SIGHUP"):
+        sig = getattr(signal, name, None)
+        if sig is not None and threading.current_thread() is threading.main_thread():
+            signal.signal(sig, stop)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     _start_up()
@@ -131,7 +154,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if argv and argv[0] in LIGHTNING_COMMANDS:
             from evgrasp.cli.train import run_lightning
 
-            return run_lightning(argv)
+            return run_lightning(argv)  # Lightning handles SIGTERM itself
+        _stop_on_signals()
         parser = build_parser(argv[0] if argv else None)
         args = parser.parse_args(argv)
         if not getattr(args, "func", None):
@@ -142,6 +166,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         return fail(str(exc))
     except OSError as exc:  # a path that cannot be created, read or written, a full disk...
         return fail(os_error_line(exc))
+    except Stopped as exc:
+        import signal
+
+        print(f"evgrasp: stopped by {signal.Signals(exc.signum).name} (every output is "
+              "complete or absent)", file=sys.stderr)
+        return 128 + exc.signum
     except KeyboardInterrupt:
         print("evgrasp: interrupted", file=sys.stderr)
         return 130

@@ -204,6 +204,11 @@ def run_lightning(argv: list[str]) -> int:
     except ArgumentError as exc:
         raise EvgraspError(one_line(str(exc))) from None
     except SystemExit as exc:
+        from pytorch_lightning.utilities.exceptions import SIGTERMException
+
+        if isinstance(exc, SIGTERMException):
+            print(f"evgrasp: {argv[0]} stopped by SIGTERM", file=sys.stderr)
+            return 143
         if exc.code not in (0, None):
             raise EvgraspError(f"{argv[0]}: invalid arguments (see `evgrasp {argv[0]} --help`)") from None
         return 0

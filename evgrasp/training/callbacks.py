@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import sys
 import time
 
 import pytorch_lightning as pl
@@ -31,6 +33,23 @@ class GraspCheckpoint(ModelCheckpoint):
         super().on_validation_end(trainer, pl_module)
         if not self._should_save_on_train_epoch_end(trainer):
             self._refresh_last(trainer)
+
+    def on_exception(self, trainer: pl.Trainer, pl_module: pl.LightningModule,
+                     exception: BaseException) -> None:
+        """Preempted (SIGTERM: Lightning stops at the next batch end): save where training is
+        into ``last.ckpt``, so that ``--ckpt_path`` on it resumes with the same steps to go."""
+        from pytorch_lightning.utilities.exceptions import SIGTERMException
+
+        if not isinstance(exception, SIGTERMException) or not self.save_last or not self.dirpath:
+            return
+        if trainer.state.fn != "fit":
+            return
+        path = os.path.join(self.dirpath, f"{self.CHECKPOINT_NAME_LAST}{self.FILE_EXTENSION}")
+        trainer.save_checkpoint(path)
+        if trainer.is_global_zero:
+            print(f"evgrasp: SIGTERM: training state saved to {path} (epoch "
+                  f"{trainer.current_epoch}, step {trainer.global_step}); resume with "
+                  f"--ckpt_path {path}", file=sys.stderr, flush=True)
 
 
 class TimeBudget(pl.Callback):

@@ -6,9 +6,25 @@ import sys
 from typing import Any
 
 import pytorch_lightning as pl
+from pytorch_lightning.plugins import CheckpointIO, TorchCheckpointIO
 from pytorch_lightning.utilities import rank_zero_info, rank_zero_only
 
 from evgrasp.hardware import Choice, cpu_info, cuda_info, resolve_training_precision
+from evgrasp.utils import atomic_output
+
+
+class AtomicCheckpointIO(TorchCheckpointIO):
+    """Lightning's ``TorchCheckpointIO`` writing each checkpoint under a temporary name and
+    renaming it when complete: a process killed while saving leaves the previous file intact,
+    and no reader ever sees a checkpoint half-written (Lightning's own truncates and rewrites
+    the file in place). Remote paths (``s3://`` ...) are left to Lightning."""
+
+    def save_checkpoint(self, checkpoint: dict[str, Any], path, storage_options: Any = None
+                        ) -> None:
+        if "://" in str(path):
+            return super().save_checkpoint(checkpoint, path, storage_options)
+        with atomic_output(path, force=True) as tmp:
+            super().save_checkpoint(checkpoint, tmp, storage_options)
 
 
 class EvgraspTrainer(pl.Trainer):
@@ -21,6 +37,9 @@ class EvgraspTrainer(pl.Trainer):
     :class:`~evgrasp.training.GraspModule` stores them in its hyperparameters). Every other
     argument is Lightning's.
 
+    Checkpoints are saved through :class:`AtomicCheckpointIO` unless ``plugins`` bring their own
+    ``CheckpointIO``.
+
     Args:
         precision: ``auto`` (bf16-mixed where the hardware computes bf16, 16-mixed on older
             CUDA devices, else 32-true) or any of Lightning's values (32-true, bf16-mixed, ...).
@@ -28,13 +47,18 @@ class EvgraspTrainer(pl.Trainer):
     """
 
     def __init__(self, *, precision: str | int | None = "auto", accelerator: str = "auto",
-                 **kwargs: Any) -> None:
+                 plugins: Any = None, **kwargs: Any) -> None:
         accel = accelerator if isinstance(accelerator, str) else type(accelerator).__name__
         choice = resolve_training_precision(precision, accel.lower(), cpu_info(), _cuda(accel))
         if choice.emulated:
             _warn(f"precision {choice.value}: {choice.reason}")
         self.precision_choice: Choice = choice
-        super().__init__(precision=choice.value, accelerator=accelerator, **kwargs)
+        plugins = [] if plugins is None else list(plugins) if isinstance(plugins, (list, tuple)) \
+            else [plugins]
+        if not any(isinstance(p, CheckpointIO) for p in plugins):
+            plugins.append(AtomicCheckpointIO())
+        super().__init__(precision=choice.value, accelerator=accelerator, plugins=plugins,
+                         **kwargs)
         rank_zero_info(f"evgrasp: precision {choice.value} ({choice.reason})")
 
 
