@@ -3,9 +3,11 @@
 Every step runs the real ``evgrasp`` command. Each step's output is complete or absent, so an
 interrupted demo picks up where it stopped when run again (training resumes from ``last.ckpt``).
 Outputs: ``runs/demo/metrics.json`` (``recording/test/...``: the recordings the model never saw;
-``test/...``: frames held out of its training recordings, the paper's image-wise protocol),
-``runs/demo/report.md`` with the Table VIII layout for both, ``runs/demo/curves.png``, ``runs/demo/predictions.png`` and, after the short
-transfer step, ``runs/demo/transfer/metrics.json``.
+``test/...``: frames held out of its training recordings, the paper's image-wise protocol;
+``other_seed/test/...``: new recordings of the same classes made with another seed),
+``runs/demo/report.md`` with the Table VIII layout for all three, ``runs/demo/curves.png``,
+``runs/demo/predictions.png`` and, after the short transfer step,
+``runs/demo/transfer/metrics.json``.
 """
 
 from __future__ import annotations
@@ -26,6 +28,8 @@ from demo_report import write_report  # noqa: E402
 from evgrasp.utils import atomic_output  # noqa: E402
 
 EVGRASP = str(Path(sys.executable).with_name("evgrasp"))
+#: recordings per class of the other-seed test set
+OTHER_SEED_RECORDINGS = 8
 
 
 def run(*args: str | Path) -> None:
@@ -60,12 +64,19 @@ def fit(configs: list[str], frames: Path, ckpt_dir: Path, extra: list[str]) -> P
     return last
 
 
+def loggers(out: Path) -> str:
+    """configs/demo.yaml's loggers, writing under ``out`` (``out/version_N``) wherever it is."""
+    return json.dumps([{"class_path": f"pytorch_lightning.loggers.{name}",
+                        "init_args": {"save_dir": str(out.parent), "name": out.name}}
+                       for name in ("CSVLogger", "TensorBoardLogger")])
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", type=Path, default=ROOT / "runs" / "demo")
     p.add_argument("--classes", type=int, default=10)
-    p.add_argument("--recordings-per-class", type=int, default=20)
-    p.add_argument("--seconds", type=float, default=0.4)
+    p.add_argument("--recordings-per-class", type=int, default=80)
+    p.add_argument("--seconds", type=float, default=0.1)
     p.add_argument("--epochs", type=int, default=None, help="override configs/demo.yaml")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
     p.add_argument("--no-transfer", action="store_true", help="skip the short transfer step")
@@ -80,12 +91,13 @@ def main() -> int:
     if not frames.exists():
         run("encode", synth, frames, "--jobs", a.jobs)
     configs = ["configs/egrasp.yaml", "configs/demo.yaml"]
-    extra = ["--trainer.default_root_dir", str(out), "--quiet"]
+    extra = ["--trainer.default_root_dir", str(out), "--trainer.logger", loggers(out), "--quiet"]
     if a.epochs:
         extra += ["--trainer.max_epochs", str(a.epochs),
                   "--lr_scheduler.init_args.T_max", str(a.epochs)]
     model = fit(configs, frames, out / "checkpoints", extra)
     metrics = test_both_protocols(configs, frames, model, out)
+    metrics = test_other_seed(model, out, a, metrics)
 
     transfer_metrics = None
     if not a.no_transfer and (ROOT / "configs" / "demo_transfer.yaml").exists():
@@ -124,6 +136,31 @@ def test_both_protocols(configs: list[str], frames: Path, model: Path, out: Path
     return merged
 
 
+def test_other_seed(model: Path, out: Path, a: argparse.Namespace, metrics: dict) -> dict:
+    """Test on new recordings of the same classes made with another seed (new trajectories,
+    light, tables, tilts, distractors, sensor noise): ``other_seed/test/...`` in metrics.json."""
+    odir = out / "other_seed"
+    synth, frames, target = odir / "synth", odir / "frames.h5", odir / "metrics.json"
+    run("synth", synth, "--classes", a.classes, "--recordings-per-class", OTHER_SEED_RECORDINGS,
+        "--seconds", a.seconds, "--seed", 1, "--class-seed", 0, "--domain", "egrasp",
+        "--jobs", a.jobs)
+    if not frames.exists():
+        run("encode", synth, frames, "--jobs", a.jobs)
+    if not target.exists() or target.stat().st_mtime < model.stat().st_mtime:
+        run("test", "--data.frames", frames, "--data.split", "all", "--ckpt_path", model,
+            "--metrics_json", target, "--trainer.logger", "false",
+            "--trainer.default_root_dir", odir, "--quiet")
+    other = json.loads(target.read_text())
+    merged = dict(metrics)
+    merged.update({f"other_seed/{k}": v for k, v in other.items() if k.startswith("test/")})
+    merged["other_seed/n_test_frames"] = other["n_test_frames"]
+    merged["protocols"] = {**metrics["protocols"], "other_seed/test/":
+                           "new recordings of the same classes, another generator seed"}
+    with atomic_output(out / "metrics.json", force=True) as tmp:
+        tmp.write_text(json.dumps(merged, indent=2) + "\n")
+    return merged
+
+
 def transfer_step(out: Path, source_ckpt: Path, a: argparse.Namespace) -> dict:
     """A short transfer: the egrasp model's shared layers, frozen, fine-tuned on the neuro domain."""
     tdir = out / "transfer"
@@ -133,7 +170,8 @@ def transfer_step(out: Path, source_ckpt: Path, a: argparse.Namespace) -> dict:
     if not frames.exists():
         run("encode", synth, frames, "--jobs", a.jobs)
     configs = ["configs/transfer.yaml", "configs/demo_transfer.yaml"]
-    extra = ["--trainer.default_root_dir", str(tdir), "--quiet", "--stage", "transfer",
+    extra = ["--trainer.default_root_dir", str(tdir), "--trainer.logger", loggers(tdir),
+             "--quiet", "--stage", "transfer",
              "--transfer.source", str(source_ckpt)]
     model = fit(configs, frames, tdir / "checkpoints", extra)
     metrics = tdir / "metrics.json"

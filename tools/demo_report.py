@@ -81,7 +81,8 @@ def plot_curves(run_dir: Path, out: Path, title: str = "") -> Path:
     axes[1].set(xlabel="epoch", ylabel="value", title="accuracy and mean IoU", ylim=(0, 1.02))
     for ax in axes:
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+        if ax.get_legend_handles_labels()[0]:  # no curves when the run wrote no CSV log
+            ax.legend(fontsize=8)
     if title:
         fig.suptitle(title)
     fig.tight_layout()
@@ -171,6 +172,9 @@ def write_report(out: Path, frames: Path, ckpt: Path, metrics: dict, wall_s: flo
             (metrics, "recording/test/"),
             "CSA-AIncepNet, synthetic egrasp: frames held out of the training recordings "
             "(image-wise, the paper's protocol)": (metrics, "test/")}
+    if "other_seed/test/acc" in metrics:
+        rows["CSA-AIncepNet, synthetic egrasp: new recordings made with another seed "
+             "(same classes)"] = (metrics, "other_seed/test/")
     if transfer_metrics:
         rows["CSA-AIncepNet, synthetic neuro with transfer (image-wise)"] = (transfer_metrics,
                                                                              "test/")
