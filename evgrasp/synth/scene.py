@@ -138,7 +138,9 @@ def _table(rng: np.random.Generator, kind: str, shape: tuple[int, int],
     base = rng.uniform(0.28, 0.4) if kind in ("wood", "tiles") else rng.uniform(0.2, 0.5)
     base = min(base, obj_reflectance / 1.6) if obj_reflectance > 0.3 else max(
         base, obj_reflectance * 2.5)
-    yy, xx = np.mgrid[0:hgt, 0:wid].astype(np.float32)
+    # open grids: every pattern below broadcasts them to the canvas only where it must
+    yy = np.arange(hgt, dtype=np.float32)[:, None]
+    xx = np.arange(wid, dtype=np.float32)[None, :]
     k = _CANVAS_PX_PER_UNIT
     if kind == "wood":
         ang = rng.uniform(0, np.pi)
@@ -177,12 +179,15 @@ def _table(rng: np.random.Generator, kind: str, shape: tuple[int, int],
 def _light(look: Look, shape: tuple[int, int], half: int) -> np.ndarray:
     """The light falling on each canvas pixel: level x gradient x (1 + spot)."""
     k = _CANVAS_PX_PER_UNIT
-    yy, xx = (np.mgrid[0:shape[0], 0:shape[1]].astype(np.float32) - half) / k
+    y = (np.arange(shape[0], dtype=np.float64) - half) / k
+    x = (np.arange(shape[1], dtype=np.float64) - half) / k
     gx, gy = look.light_tilt
     gain, sx, sy, sr = look.spot
-    light = np.exp(gx * xx + gy * yy)
+    # both factors are separable in x and y: outer products of two vectors
+    light = np.outer(np.exp(gy * y), np.exp(gx * x))
     if gain:
-        light *= 1 + gain * np.exp(-((xx - sx) ** 2 + (yy - sy) ** 2) / (2 * sr * sr))
+        spot = np.outer(np.exp(-(y - sy) ** 2 / (2 * sr * sr)), np.exp(-(x - sx) ** 2 / (2 * sr * sr)))
+        light *= 1 + gain * spot
     return (look.illumination * light).astype(np.float32)
 
 
