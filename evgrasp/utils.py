@@ -36,14 +36,16 @@ def remove_stale_partials(path: Path) -> list[Path]:
     """Remove the temporaries of ``path`` left by processes that no longer exist (killed, power
     lost); a temporary of a live process is left alone. Returns what was removed."""
     removed = []
-    prefix = f".{path.name}."
+    prefix = f"{path.name}."
     try:
         entries = list(path.parent.iterdir())
     except OSError:
         return removed
     for entry in entries:
-        name = entry.name
-        if not (name.startswith(prefix) and name.endswith(PARTIAL_SUFFIX)):
+        # ``..NAME.PID.N.partial.PID.M.partial``: a writer's own temporary inside ours
+        name = entry.name.lstrip(".")
+        if not (entry.name.startswith(".") and name.startswith(prefix)
+                and name.endswith(PARTIAL_SUFFIX)):
             continue
         pid = name[len(prefix):-len(PARTIAL_SUFFIX)].split(".")[0]
         if not pid.isdigit() or int(pid) == os.getpid() or _pid_alive(int(pid)):

@@ -104,10 +104,12 @@ def test_temporaries_of_dead_processes_are_removed_by_the_next_writer(tmp_path):
     dead = tmp_path / f".out.h5.{_dead_pid()}.0.partial"
     alive = tmp_path / f".out.h5.{os.getppid()}.3.partial"
     other = tmp_path / ".other.h5.1.partial"
-    for p in (dead, alive, other):
+    pid = dead.name.split(".")[3]
+    nested = tmp_path / f".{dead.name}.{pid}.1.partial"  # a writer's temporary inside ours
+    for p in (dead, alive, other, nested):
         p.write_bytes(b"half")
-    assert remove_stale_partials(target) == [dead]
-    assert alive.exists() and other.exists() and not dead.exists()
+    assert sorted(remove_stale_partials(target)) == sorted([dead, nested])
+    assert alive.exists() and other.exists() and not dead.exists() and not nested.exists()
     dead.write_bytes(b"half")
     proc = run_cli("synth", tmp_path / "s", "--classes", "1", "--recordings-per-class", "1",
                    "--seconds", "0.05", "--quiet")

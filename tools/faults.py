@@ -168,6 +168,7 @@ def main() -> int:
     p.add_argument("--pairs", type=int, default=5, help="two-writer races per command")
     p.add_argument("--events", type=int, default=4_000_000, help="events of the input file")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--only", default=None, help="comma list of commands (default: all)")
     a = p.parse_args()
     print(machine_line())
     rng = random.Random(a.seed)
@@ -176,6 +177,8 @@ def main() -> int:
         work = Path(tmp)
         inp = make_input(work, a.events)
         for name, (args, out_name) in commands(inp).items():
+            if a.only and name not in a.only.split(","):
+                continue
             cwork = work / name
             cwork.mkdir()
             ref, duration = reference(args, cwork, out_name)
