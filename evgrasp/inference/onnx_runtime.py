@@ -29,11 +29,6 @@ def _ort():
     return onnxruntime
 
 
-def read_onnx_spec(path: str | os.PathLike) -> ModelSpec:
-    """The :class:`ModelSpec` stored in an exported model's metadata."""
-    return OnnxBackend(path).spec
-
-
 def unreadable_model(path: Path, exc: Exception) -> EvgraspError:
     """Our one-line error for an ONNX file a runtime cannot load: the first line of its
     message (runtimes raise their own exception types, often with pages of detail)."""

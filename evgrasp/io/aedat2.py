@@ -1,4 +1,4 @@
-"""AEDAT 2.0 (jAER) with the DAVIS address layout, decoded with NumPy over big blocks.
+"""AEDAT 2.0 (jAER) with the DAVIS address layout, decoded by a Numba kernel over big blocks.
 
 Layout (REFERENCE s.1): big-endian uint32 address + int32 timestamp. Address bit 31 set =
 APS/IMU sample, bit 10 set = external input event (both skipped and counted); bits 30-22 raw y,

@@ -1,4 +1,5 @@
-"""AEDAT 3.1 (cAER / libcaer): little-endian packets, polarity packets decoded with NumPy.
+"""AEDAT 3.1 (cAER / libcaer): little-endian packets, polarity packets decoded by a Numba
+kernel.
 
 Each packet is a 28-byte header (int16 type, int16 source, int32 eventSize, eventTSOffset,
 eventTSOverflow, eventCapacity, eventNumber, eventValid) and ``eventCapacity * eventSize``
