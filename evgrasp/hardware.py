@@ -202,6 +202,13 @@ def resolve_inference(runtime: str | None, precision: str | None, model_is_onnx:
                       else "auto: the CPU's features could not be read")
 
 
+def installed(*modules: str) -> bool:
+    """Whether every one of ``modules`` can be imported (looked up, not imported)."""
+    import importlib.util
+
+    return all(importlib.util.find_spec(m) is not None for m in modules)
+
+
 def machine_line() -> str:
     """What every benchmark prints first: CPU, vector extensions, cores, library versions."""
     from importlib import metadata

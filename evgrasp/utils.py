@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import itertools
 import os
 import queue
 import sys
@@ -19,7 +20,17 @@ T = TypeVar("T")
 #: the temporary name of an output being written: ``.NAME.PID.N.partial`` beside it (N counts
 #: this process's temporaries, so that two writers in one process never share one)
 PARTIAL_SUFFIX = ".partial"
-_partial_count = iter(range(1 << 62))
+_partial_count = itertools.count()
+
+
+def _remove(path: Path, ignore_dir_errors: bool = False) -> None:
+    """Delete a temporary file or folder."""
+    if path.is_dir() and not path.is_symlink():
+        import shutil
+
+        shutil.rmtree(path, ignore_errors=ignore_dir_errors)
+    else:
+        path.unlink()
 
 
 def _pid_alive(pid: int) -> bool:
@@ -51,12 +62,7 @@ def remove_stale_partials(path: Path) -> list[Path]:
         if not pid.isdigit() or int(pid) == os.getpid() or _pid_alive(int(pid)):
             continue
         with contextlib.suppress(OSError):
-            if entry.is_dir() and not entry.is_symlink():
-                import shutil
-
-                shutil.rmtree(entry)
-            else:
-                entry.unlink()
+            _remove(entry)
             removed.append(entry)
             print(f"evgrasp: removed {entry}, left by process {pid} that no longer runs",
                   file=sys.stderr)
@@ -112,12 +118,7 @@ def atomic_output(path: str | os.PathLike, force: bool = False) -> Iterator[Path
         _publish(tmp, path, force)
     finally:
         if tmp.exists() or tmp.is_symlink():
-            if tmp.is_dir() and not tmp.is_symlink():
-                import shutil
-
-                shutil.rmtree(tmp, ignore_errors=True)
-            else:
-                tmp.unlink()
+            _remove(tmp, ignore_dir_errors=True)
 
 
 def stderr_is_terminal() -> bool:

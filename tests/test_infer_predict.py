@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import csv
-import importlib.util
 import shutil
 
 import cv2
@@ -15,7 +14,7 @@ from conftest import assert_clean_error, run_cli, shared_file
 from test_infer_support import CLASSES, INPUT_SIZE, infer_inputs, write_labels_csv
 
 from evgrasp.errors import EvgraspError
-from evgrasp.hardware import cpu_info, resolve_inference
+from evgrasp.hardware import cpu_info, installed, resolve_inference
 from evgrasp.inference import InferenceWarning, Predictor, preprocess
 from evgrasp.inference.predictor import box_iou
 from evgrasp.inference.render import FrameSink, draw
@@ -98,10 +97,8 @@ def test_cli_predict_frames_file(infer_data, tmp_path):
     proc = run_cli("predict", infer_data["ckpt"], infer_data["frames"], "--out", out, check=True)
     assert "26 windows predicted; 25 labelled: accuracy" in proc.stderr
     # runtime and precision default to auto, and the choice is printed with its reason
-    rt, prec = resolve_inference("auto", "auto", False, cpu_info(),
-                                 importlib.util.find_spec("openvino") is not None,
-                                 all(importlib.util.find_spec(m) is not None
-                                     for m in ("onnxruntime", "onnx")))
+    rt, prec = resolve_inference("auto", "auto", False, cpu_info(), installed("openvino"),
+                                 installed("onnxruntime", "onnx"))
     assert (f"evgrasp: runtime {rt.value} ({rt.reason}), precision {prec.value} ({prec.reason})"
             in proc.stderr), proc.stderr
     rows = _rows(out)

@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from evgrasp.encode import EncoderConfig, StreamEncoder  # noqa: E402
-from evgrasp.hardware import cpu_info, machine_line, resolve_inference  # noqa: E402
+from evgrasp.hardware import cpu_info, installed, machine_line, resolve_inference  # noqa: E402
 from evgrasp.inference import ModelSpec, Predictor, TorchBackend, preprocess  # noqa: E402
 from evgrasp.inference.onnx_export import export_onnx  # noqa: E402
 from evgrasp.inference.onnx_runtime import OnnxBackend  # noqa: E402
@@ -294,13 +294,9 @@ def main() -> int:
                              f"precision's peak, {med / fp32_limit:.1f}x the fp32 FLOP limit "
                              f"({fp32_limit:.1f} ms)")
             by_name = {n: m for m, n, _, _ in results}
-            import importlib.util
-
-            with_ort = all(importlib.util.find_spec(m) is not None
-                           for m in ("onnxruntime", "onnx"))
             for kind, is_onnx in (("a .ckpt", False), ("a .onnx", True)):
                 rt, prec = resolve_inference("auto", "auto", is_onnx, cpu_info(), with_openvino,
-                                             with_ort)
+                                             installed("onnxruntime", "onnx"))
                 row = AUTO_ROWS.get((rt.value, prec.value))
                 if row in by_name:
                     summaries.append(f"{size[0]}x{size[1]}: `--runtime auto --precision auto` "

@@ -145,7 +145,6 @@ class EpochReencoder:
         index: dict[tuple[int, int], int] = {}
         self.item_rec = np.empty(self.n, np.int64)
         self.item_k = np.empty(self.n, np.int64)
-        self.cfgs: list[EncoderConfig] = []
         for fi, path in enumerate(frames_paths):
             with h5py.File(path, "r") as f:
                 attrs = dict(f.attrs)
@@ -156,7 +155,6 @@ class EpochReencoder:
                 t_end = f["t_end_us"][:]
                 width, height = int(attrs["width"]), int(attrs["height"])
             cfg = EncoderConfig.from_attrs(attrs)
-            self.cfgs.append(cfg)
             tolerance = int(attrs.get("label_tolerance_us", DEFAULT_TOLERANCE_US))
             mine = np.flatnonzero(items_file == fi)
             for r in np.unique(rec_of[items_frame[mine]]):

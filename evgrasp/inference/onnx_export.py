@@ -67,6 +67,15 @@ def _export_proto(net: nn.Module, example: torch.Tensor, opset: int | None,
             return second()
 
 
+def _grasp_proto(spec: ModelSpec, net: nn.Module, opset: int | None, quick: bool = False):
+    """``net`` (put in eval mode, fp32) as an ONNX ModelProto carrying ``spec`` as metadata."""
+    proto = _export_proto(net.eval().float(), torch.rand(2, spec.in_channels, *spec.input_size),
+                          opset, quick=quick)
+    _set_metadata(proto, spec.to_metadata())
+    proto.producer_name = "evgrasp"
+    return proto
+
+
 def onnx_model_bytes(spec: ModelSpec, net: nn.Module, name: str = "checkpoint") -> bytes:
     """``net`` as a serialised ONNX model with its metadata, in memory (for ONNX Runtime on a
     checkpoint: ``predict --runtime onnxruntime model.ckpt``); checked against PyTorch."""
@@ -75,12 +84,7 @@ def onnx_model_bytes(spec: ModelSpec, net: nn.Module, name: str = "checkpoint") 
     except ImportError:
         raise EvgraspError("ONNX Runtime on a checkpoint needs the 'onnx' package: pip "
                            "install 'evgrasp[deploy]' (or --runtime torch)") from None
-    net = net.eval().float()
-    proto = _export_proto(net, torch.rand(2, spec.in_channels, *spec.input_size), None,
-                          quick=True)
-    _set_metadata(proto, spec.to_metadata())
-    proto.producer_name = "evgrasp"
-    model = proto.SerializeToString()
+    model = _grasp_proto(spec, net, None, quick=True).SerializeToString()
     diffs = compare_with_torch(model, net, spec)
     if max(diffs.values()) > TOLERANCE:
         raise EvgraspError(f"{name}: ONNX outputs differ from PyTorch by "
@@ -106,11 +110,7 @@ def export_onnx(spec: ModelSpec, net: nn.Module, path: str | os.PathLike, force:
         import onnx
     except ImportError:
         raise EvgraspError("ONNX export needs the 'onnx' package: pip install 'evgrasp[deploy]'") from None
-    net = net.eval().float()
-    example = torch.rand(2, spec.in_channels, *spec.input_size)
-    proto = _export_proto(net, example, opset)
-    _set_metadata(proto, spec.to_metadata())
-    proto.producer_name = "evgrasp"
+    proto = _grasp_proto(spec, net, opset)
     tolerance = INT8_TOLERANCE if int8_dense else TOLERANCE
     with atomic_output(path, force=force) as tmp:
         onnx.save_model(proto, os.fspath(tmp))

@@ -158,23 +158,18 @@ class Predictor:
 
         ``runtime``: ``"torch"`` (the default for a ``.ckpt``), ``"onnxruntime"`` (the default for
         a ``.onnx``; a checkpoint's network is exported in memory, 2-3 s at start) or
-        ``"openvino"`` (either; a checkpoint's network is converted in memory). ``precision`` is fp32 or bf16 for PyTorch and OpenVINO; ONNX
-        Runtime runs fp32 only. ``"auto"`` for either picks the fastest this CPU has
+        ``"openvino"`` (either; a checkpoint's network is converted in memory). ``precision`` is
+        fp32 or bf16 for PyTorch and OpenVINO; ONNX Runtime runs fp32 only. ``"auto"`` for either picks the fastest this CPU has
         (:func:`evgrasp.hardware.resolve_inference`); :attr:`choice` says what was picked and why.
         """
         path = Path(path)
         is_onnx = path.suffix.lower() == ".onnx"
         choice = None
         if "auto" in (runtime, precision):
-            import importlib.util
+            from evgrasp.hardware import cpu_info, installed, resolve_inference
 
-            from evgrasp.hardware import cpu_info, resolve_inference
-
-            have_openvino = importlib.util.find_spec("openvino") is not None
-            have_ort = all(importlib.util.find_spec(m) is not None
-                           for m in ("onnxruntime", "onnx"))
-            rt, prec = resolve_inference(runtime, precision, is_onnx, cpu_info(), have_openvino,
-                                         have_ort)
+            rt, prec = resolve_inference(runtime, precision, is_onnx, cpu_info(),
+                                         installed("openvino"), installed("onnxruntime", "onnx"))
             runtime, precision = rt.value, prec.value
             choice = f"runtime {runtime} ({rt.reason}), precision {precision} ({prec.reason})"
         runtime = runtime or ("onnxruntime" if is_onnx else "torch")
