@@ -64,11 +64,6 @@ class Events:
         return out
 
     @classmethod
-    def from_structured(cls, array: np.ndarray, sensor_size: tuple[int, int], camera: str = "") -> Events:
-        """Build from any structured array with fields ``t, x, y, p``."""
-        return cls(array["t"], array["x"], array["y"], array["p"], sensor_size, camera)
-
-    @classmethod
     def empty(cls, sensor_size: tuple[int, int], camera: str = "") -> Events:
         z = np.zeros(0)
         return cls(z, z, z, z, sensor_size, camera)

@@ -1,5 +1,7 @@
 """LZF compression in Numba, for writing HDF5 chunks that h5py's built-in ``lzf`` filter reads.
 
+Only the compressor: h5py's filter decodes (the tests hold a reference decoder).
+
 HDF5 compresses a dataset's chunks one at a time while holding h5py's lock, so the frames file
 writer spent more time in the filter than the encoder in its kernel. This compressor releases
 the GIL: the writer compresses frames on a thread pool, in parallel with the encoder, and hands
@@ -24,7 +26,6 @@ from __future__ import annotations
 
 import numba as nb
 import numpy as np
-from numba.cpython.unsafe.numbers import trailing_zeros
 
 HLOG = 14
 MAX_LIT = 32
@@ -35,6 +36,37 @@ SKIP_TRIGGER = 4
 
 
 U = np.uint64  # array indices as unsigned: Numba then skips the negative-index wraparound
+
+#: de Bruijn sequence B(2, 6): the top 6 bits of ``lowest_bit * _DE_BRUIJN`` (mod 2**64) are
+#: distinct for each of the 64 single-bit values
+_DE_BRUIJN = U(0x03F79D71B4CB0A89)
+
+
+def _de_bruijn_index() -> np.ndarray:
+    """Bit position of each single-bit value, by the top 6 bits of its de Bruijn product."""
+    index = np.zeros(64, np.uint64)
+    for bit in range(64):
+        index[(_DE_BRUIJN << U(bit)) >> U(58)] = bit  # uint64 shifts wrap, as in the kernel
+    return index
+
+
+_DE_BRUIJN_INDEX = _de_bruijn_index()
+
+
+@nb.njit(inline="always")
+def trailing_zeros_fallback(v):
+    """Trailing zero bits of a uint64 (64 for 0), with a de Bruijn multiplication: used when
+    Numba no longer has ``numba.cpython.unsafe.numbers.trailing_zeros`` (one LLVM ``cttz``)."""
+    v = U(v)
+    if v == U(0):
+        return U(64)
+    return _DE_BRUIJN_INDEX[((v & (~v + U(1))) * _DE_BRUIJN) >> U(58)]
+
+
+try:  # semi-private: the LLVM intrinsic, one instruction; tests/test_lzf.py says when it goes
+    from numba.cpython.unsafe.numbers import trailing_zeros
+except ImportError:  # pragma: no cover - depends on the Numba version
+    trailing_zeros = trailing_zeros_fallback
 
 
 @nb.njit(inline="always")
@@ -130,43 +162,6 @@ def compress_into(src: np.ndarray, dst: np.ndarray, table: np.ndarray) -> int:
     return op
 
 
-@nb.njit(cache=True, nogil=True)
-def decompress_into(src: np.ndarray, dst: np.ndarray) -> int:
-    """Decompress LZF ``src`` into ``dst``; the size produced, or -1 for corrupt input."""
-    n = src.shape[0]
-    cap = dst.shape[0]
-    i = 0
-    op = 0
-    while i < n:
-        c = np.int64(src[i])
-        i += 1
-        if c < 32:
-            c += 1
-            if i + c > n or op + c > cap:
-                return -1
-            dst[op:op + c] = src[i:i + c]
-            op += c
-            i += c
-        else:
-            length = c >> 5
-            if length == 7:
-                if i >= n:
-                    return -1
-                length += src[i]
-                i += 1
-            if i >= n:
-                return -1
-            ref = op - ((c & 0x1F) << 8) - 1 - src[i]
-            i += 1
-            length += 2
-            if ref < 0 or op + length > cap:
-                return -1
-            for k in range(length):
-                dst[op + k] = dst[ref + k]
-            op += length
-    return op
-
-
 def compress(data: np.ndarray | bytes) -> bytes | None:
     """LZF bytes of ``data``, or None when compression would not make it smaller."""
     src = np.frombuffer(data, np.uint8) if isinstance(data, bytes) else \
@@ -174,12 +169,3 @@ def compress(data: np.ndarray | bytes) -> bytes | None:
     dst = np.empty(max(len(src) - 1, 0), np.uint8)
     size = compress_into(src, dst, np.empty(1 << HLOG, np.int64))
     return dst[:size].tobytes() if size else None
-
-
-def decompress(data: bytes, size: int) -> bytes:
-    """The ``size`` bytes that LZF ``data`` encodes (ValueError if it is corrupt)."""
-    dst = np.empty(size, np.uint8)
-    got = decompress_into(np.frombuffer(data, np.uint8), dst)
-    if got != size:
-        raise ValueError(f"corrupt LZF data: {got} bytes decoded, {size} expected")
-    return dst.tobytes()

@@ -2,34 +2,54 @@
 
 from __future__ import annotations
 
+import types
+
 import h5py
+import numba
 import numpy as np
 import pytest
 
 from evgrasp import lzf
 from evgrasp.framesfile import FramesWriter
 
+try:  # semi-private (see test_numba_still_has_the_trailing_zeros_intrinsic)
+    from numba.cpython.unsafe.numbers import trailing_zeros as numba_trailing_zeros
+except ImportError:
+    numba_trailing_zeros = None
+_INTRINSIC = numba_trailing_zeros or lzf.trailing_zeros_fallback  # what _counts may compile
 
-def reference_decompress(data: bytes) -> bytes:
-    """liblzf's format, decoded byte by byte in plain Python."""
+
+def reference_decompress(data: bytes, size: int | None = None) -> bytes:
+    """liblzf's format, decoded byte by byte in plain Python; ValueError for corrupt input (a
+    literal run or a back reference cut short, a reference before the start, or not ``size``
+    bytes out). The oracle of the compressor: evgrasp only compresses (h5py decodes)."""
     out = bytearray()
     i = 0
     while i < len(data):
         c = data[i]
         i += 1
         if c < 32:
+            if i + c + 1 > len(data):
+                raise ValueError(f"corrupt LZF data: literal run past the end at byte {i - 1}")
             out += data[i:i + c + 1]
             i += c + 1
         else:
             length = c >> 5
             if length == 7:
+                if i >= len(data):
+                    raise ValueError(f"corrupt LZF data: reference cut short at byte {i - 1}")
                 length += data[i]
                 i += 1
+            if i >= len(data):
+                raise ValueError(f"corrupt LZF data: reference cut short at byte {i - 1}")
             ref = len(out) - ((c & 0x1F) << 8) - 1 - data[i]
             i += 1
-            assert ref >= 0
+            if ref < 0:
+                raise ValueError(f"corrupt LZF data: reference before the start at byte {i - 2}")
             for k in range(length + 2):
                 out.append(out[ref + k])
+    if size is not None and len(out) != size:
+        raise ValueError(f"corrupt LZF data: {len(out)} bytes decoded, {size} expected")
     return bytes(out)
 
 
@@ -60,8 +80,7 @@ def test_round_trip_and_reference(name: str) -> None:
     data = _cases()[name]
     packed = lzf.compress(data)
     assert packed is not None and len(packed) < data.nbytes
-    assert reference_decompress(packed) == data.tobytes()
-    assert lzf.decompress(packed, data.nbytes) == data.tobytes()
+    assert reference_decompress(packed, data.nbytes) == data.tobytes()
 
 
 @pytest.mark.parametrize("data", [b"", b"\x01", b"\x01\x02", np.random.default_rng(1).integers(
@@ -81,10 +100,68 @@ def test_does_not_write_past_a_small_output() -> None:
         assert (dst[cap:] == 0xAB).all()
 
 
-@pytest.mark.parametrize("corrupt", [b"\x05ab", b"\xe0", b"\x20\x05", b"\x00a\x20\x09"])
+@pytest.mark.parametrize("corrupt", [b"\x05ab", b"\xe0", b"\x20\x05", b"\x00a\x20\x09", b"\x02abc"])
 def test_corrupt_input_is_an_error(corrupt: bytes) -> None:
     with pytest.raises(ValueError, match="corrupt LZF"):
-        lzf.decompress(corrupt, 16)
+        reference_decompress(corrupt, 16)
+
+
+def test_numba_still_has_the_trailing_zeros_intrinsic() -> None:
+    """When this fails, Numba moved or dropped its semi-private intrinsic: evgrasp.lzf now runs
+    on its de Bruijn fallback (correct, tested below): time ``evgrasp encode`` (tools/bench_encode.py
+    writes frames files) and update or drop the import."""
+    assert numba_trailing_zeros is not None, (
+        f"numba {numba.__version__}: numba.cpython.unsafe.numbers.trailing_zeros is gone; "
+        "evgrasp.lzf uses trailing_zeros_fallback now")
+    assert lzf.trailing_zeros is numba_trailing_zeros, "evgrasp.lzf does not use the intrinsic"
+
+
+@numba.njit
+def _counts(values: np.ndarray, intrinsic: bool) -> tuple[np.ndarray, np.ndarray]:
+    """(fallback, intrinsic) trailing zeros of each uint64 (the intrinsic's zeros if not asked)."""
+    fallback = np.empty(len(values), np.int64)
+    real = np.zeros(len(values), np.int64)
+    for k in range(len(values)):
+        fallback[k] = lzf.trailing_zeros_fallback(values[k])
+        if intrinsic:
+            real[k] = _INTRINSIC(values[k])
+    return fallback, real
+
+
+def test_trailing_zeros_fallback_equals_the_intrinsic() -> None:
+    rng = np.random.default_rng(4)
+    bits = np.uint64(1) << np.arange(64, dtype=np.uint64)
+    values = np.concatenate([
+        np.array([0, 1, 2**63, 2**64 - 1, 0xFF00, 0x8000_0000_0000_0001], np.uint64),
+        bits,  # each single bit
+        bits | (bits << np.uint64(1)),  # two low bits, the top one wrapping
+        ~(bits - np.uint64(1)),  # everything from each bit up
+        rng.integers(0, 2**64, 20_000, np.uint64, endpoint=False),
+        # random words with k trailing zeros, for every k
+        (rng.integers(0, 2**64, 64 * 50, np.uint64, endpoint=False) | np.uint64(1))
+        << np.repeat(np.arange(64, dtype=np.uint64), 50),
+    ])
+    fallback, real = _counts(values, numba_trailing_zeros is not None)
+    # plain Python: the lowest set bit's position (64 for 0, as LLVM's cttz)
+    oracle = np.array([(v & -v).bit_length() - 1 if v else 64 for v in map(int, values)])
+    bad = np.flatnonzero(fallback != oracle)
+    assert not len(bad), f"fallback wrong at {[hex(v) for v in values[bad[:5]]]}"
+    if numba_trailing_zeros is not None:
+        bad = np.flatnonzero(fallback != real)
+        assert not len(bad), f"fallback differs from Numba's at {[hex(v) for v in values[bad[:5]]]}"
+
+
+def test_compressor_with_the_fallback_writes_the_same_bytes() -> None:
+    """compress_into recompiled with trailing_zeros_fallback (what runs once Numba drops the
+    intrinsic) gives the same LZF bytes."""
+    py = lzf.compress_into.py_func
+    with_fallback = numba.njit(nogil=True)(types.FunctionType(
+        py.__code__, {**vars(lzf), "trailing_zeros": lzf.trailing_zeros_fallback}, py.__name__))
+    table = np.empty(1 << lzf.HLOG, np.int64)
+    for name, data in _cases().items():
+        dst = np.empty(data.nbytes, np.uint8)
+        size = with_fallback(data, dst, table)
+        assert dst[:size].tobytes() == lzf.compress(data), name
 
 
 def test_h5py_reads_the_frames_writer_chunks(tmp_path) -> None:

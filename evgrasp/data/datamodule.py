@@ -282,9 +282,6 @@ class GraspDataModule(pl.LightningDataModule):
         """What the test loader's figures measure (see :data:`PROTOCOLS`)."""
         return PROTOCOLS["holdout" if self.test_on == "holdout" else self.split]
 
-    def split_sizes(self) -> dict[str, int]:
-        return {k: len(v) for k, v in self.splits.items()}
-
 
 def check_classes(data_classes: Sequence[str], model_classes: Sequence[str], where: str) -> None:
     """The model's classes must be the data's, in the same order (ids index into the list)."""

@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from evgrasp import geometry
 from evgrasp.errors import EvgraspError
 from evgrasp.events import Events
 from evgrasp.inference.onnx_runtime import softmax
@@ -84,18 +85,12 @@ def preprocess(frames: np.ndarray, input_size: tuple[int, int]) -> np.ndarray:
 
 
 def box_iou(box: np.ndarray, truth: np.ndarray) -> float:
-    """Largest IoU of one (4,) box with any of the (K, 4) true boxes (NaN when K = 0)."""
+    """Largest IoU of one (4,) box with any of the (K, 4) true boxes (NaN when K = 0 or the box
+    is not finite); :func:`evgrasp.geometry.iou` in float64."""
     truth = np.asarray(truth, np.float64).reshape(-1, 4)
     if len(truth) == 0 or not np.all(np.isfinite(box)):
         return float("nan")
-    ix = np.clip(np.minimum(box[2], truth[:, 2]) - np.maximum(box[0], truth[:, 0]), 0, None)
-    iy = np.clip(np.minimum(box[3], truth[:, 3]) - np.maximum(box[1], truth[:, 1]), 0, None)
-    inter = ix * iy
-    area = max(box[2] - box[0], 0) * max(box[3] - box[1], 0)
-    areas = (truth[:, 2] - truth[:, 0]).clip(0) * (truth[:, 3] - truth[:, 1]).clip(0)
-    union = area + areas - inter
-    iou = np.where(union > 0, inter / np.where(union > 0, union, 1), 0.0)
-    return float(iou.max())
+    return float(geometry.iou(np.asarray(box, np.float64), truth).max())
 
 
 @dataclass
@@ -310,7 +305,7 @@ class Predictor:
 def labels_for_windows(labels, t_end_us: np.ndarray, tolerance_us: int | None = None
                        ) -> tuple[list[str | None], list[np.ndarray]]:
     """True class (None = unlabelled) and (K, 4) true boxes of each window, from a recording's
-    :class:`~evgrasp.labels.GraspLabels` (REFERENCE s.3: latest labels within the tolerance)."""
+    :class:`~evgrasp.labels.GraspLabels` (docs/formats.md: latest labels within the tolerance)."""
     from evgrasp.labels import DEFAULT_TOLERANCE_US, rect_to_bbox
 
     tol = DEFAULT_TOLERANCE_US if tolerance_us is None else int(tolerance_us)

@@ -11,7 +11,6 @@ from part to part through the timestamp before each part, read from the file).
 
 from __future__ import annotations
 
-import ast
 import json
 import mmap
 import os
@@ -28,7 +27,7 @@ from evgrasp.io.base import Recording, event_columns
 from evgrasp.utils import usable_cores
 
 MAGIC = b"\x93NUMPY"
-#: reserved header size of our writer (room for any 20-digit event count), a multiple of 64
+#: reserved header size of our writer (room for event counts of up to 12 digits), a multiple of 64
 _HEADER_BYTES = 128
 #: a block is converted in parallel parts of at least this many events
 _MIN_PART = 1 << 16
@@ -189,11 +188,14 @@ def _common_layout(dtype: np.dtype) -> str | None:
 
 def _header(n: int) -> bytes:
     """A version-1.0 .npy header for ``n`` events, padded to :data:`_HEADER_BYTES`."""
+    # a repr of str, bool and int values is the Python literal np.lib.format parses (int(n): the
+    # repr of a NumPy integer, "np.int64(5)", is not one)
     text = repr({"descr": np.lib.format.dtype_to_descr(EVENT_DTYPE), "fortran_order": False,
-                 "shape": (n,)})
-    ast.literal_eval(text)
+                 "shape": (int(n),)})
     body = text.encode("latin1")
     pad = _HEADER_BYTES - 10 - len(body) - 1
+    if pad < 0:  # 13 digits and more (10**12 events, 13 TB)
+        raise ValueError(f"{n} events do not fit the {_HEADER_BYTES}-byte .npy header")
     return MAGIC + b"\x01\x00" + (_HEADER_BYTES - 10).to_bytes(2, "little") + body + b" " * pad + b"\n"
 
 

@@ -2,37 +2,41 @@
 
 Boxes are (x_min, y_min, x_max, y_max). A frame may have several ground-truth boxes, padded with
 NaN rows to a common K; the prediction is scored against its best-matching box (highest IoU, the
-first one on ties), as REFERENCE section 6 says.
+first one on ties), as docs/metrics.md says.
 """
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 
 import torch
-from torchmetrics import Metric
+from torchmetrics import Metric, MetricCollection
+from torchmetrics.classification import (
+    MulticlassAccuracy,
+    MulticlassF1Score,
+    MulticlassPrecision,
+    MulticlassRecall,
+)
+
+from evgrasp import geometry
 
 #: Jaccard thresholds of the paper (section III-A, Eq. 21)
 PAPER_THRESHOLDS = (0.25, 0.30, 0.35, 0.40)
+#: what :class:`ClassMetrics` maps negative target ids (frames without a class) to, and skips
+IGNORE_INDEX = -1
+#: the values of :class:`ClassMetrics`, in this order
+CLASS_METRICS = ("acc", "precision", "recall", "f1")
 
 
 def box_iou(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
     """IoU of each prediction (B, 4) with each of its ground-truth boxes (B, K, 4) -> (B, K).
 
-    A box with x_max < x_min (or y) has zero area; NaN ground-truth rows give NaN.
+    :func:`evgrasp.geometry.iou` in float32 (the definition inference uses too). A box with
+    x_max < x_min (or y) has zero area; NaN ground-truth rows (padding) give NaN.
     """
-    pred = pred.float().unsqueeze(1)
     gt = gt.float()
-    iw = (torch.minimum(pred[..., 2], gt[..., 2]) - torch.maximum(pred[..., 0], gt[..., 0])).clamp(min=0)
-    ih = (torch.minimum(pred[..., 3], gt[..., 3]) - torch.maximum(pred[..., 1], gt[..., 1])).clamp(min=0)
-    inter = iw * ih
-
-    def area(b: torch.Tensor) -> torch.Tensor:
-        return (b[..., 2] - b[..., 0]).clamp(min=0) * (b[..., 3] - b[..., 1]).clamp(min=0)
-
-    union = area(pred) + area(gt) - inter
-    iou = torch.where(union > 0, inter / union.clamp(min=torch.finfo(torch.float32).tiny),
-                      torch.zeros_like(inter))
+    iou = geometry.iou(pred.float().unsqueeze(1), gt)
     return torch.where(torch.isnan(gt).any(dim=-1), torch.full_like(iou, float("nan")), iou)
 
 
@@ -96,45 +100,78 @@ class BoxMetrics(Metric):
 
 
 class ClassMetrics(Metric):
-    """Accuracy and macro precision, recall and F1 from a confusion matrix.
+    """Accuracy and macro precision, recall and F1: torchmetrics' multiclass metrics, together.
 
-    Macro averages run over the classes present in the targets or the predictions of the whole
-    epoch; a class absent from both has no defined precision or recall and is left out (with
-    all classes always counted, a 91-class model evaluated on 10 objects would be capped at
-    10/91). A class that is predicted but never true has recall 0/0 := 0; one that is true but
-    never predicted has precision 0/0 := 0 (scikit-learn's ``zero_division=0``). Macro F1 is the
-    mean of the per-class F1 scores (not the F1 of macro precision and recall).
+    Accuracy is micro (correct frames / frames). Macro averages run over the classes present in
+    the targets or the predictions of the whole epoch; a class absent from both has no defined
+    precision or recall and is left out (with all classes always counted, a 91-class model
+    evaluated on 10 objects would be capped at 10/91). A class that is predicted but never true
+    has recall 0/0 := 0; one that is true but never predicted has precision 0/0 := 0
+    (scikit-learn's ``zero_division=0``). Macro F1 is the mean of the per-class F1 scores (not
+    the F1 of macro precision and recall). Frames with a negative target id are skipped; an
+    epoch without frames gives 0 everywhere. These are torchmetrics' ``average="micro"`` /
+    ``"macro"`` definitions (its macro weights leave out classes with tp + fp + fn = 0).
+
+    The four torchmetrics metrics hold (and sync) the state; this metric forwards
+    ``update``, ``forward``, ``compute`` and ``reset`` to them and counts their updates.
     """
 
     full_state_update = False
     higher_is_better = True
 
     def __init__(self, num_classes: int, **kwargs):
-        super().__init__(**kwargs)
+        super().__init__(compute_with_cache=False)  # the four metrics cache and sync
         self.num_classes = int(num_classes)
-        self.add_state("confusion", torch.zeros(self.num_classes, self.num_classes, dtype=torch.long),
-                       dist_reduce_fx="sum")
+        # validate_args=False: no per-batch torch.unique (a device sync); ids are trusted
+        common = {"num_classes": self.num_classes, "ignore_index": IGNORE_INDEX,
+                  "validate_args": False, **kwargs}
+        self.scores = MetricCollection({
+            "acc": MulticlassAccuracy(average="micro", **common),
+            "precision": MulticlassPrecision(average="macro", **common),
+            "recall": MulticlassRecall(average="macro", **common),
+            "f1": MulticlassF1Score(average="macro", **common)}, compute_groups=False)
+
+    @staticmethod
+    def _ids(logits_or_pred: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Predicted and target ids as one (1, N) row each (an empty batch stays valid), every
+        negative target id mapped to :data:`IGNORE_INDEX`."""
+        pred = logits_or_pred.argmax(dim=1) if logits_or_pred.dim() == 2 else logits_or_pred
+        return (pred.long().reshape(1, -1),
+                target.long().reshape(1, -1).clamp(min=IGNORE_INDEX))
 
     def update(self, logits_or_pred: torch.Tensor, target: torch.Tensor) -> None:
         """Logits (B, C) or predicted class ids (B,); target ids (B,) (negative ids are skipped)."""
-        pred = logits_or_pred.argmax(dim=1) if logits_or_pred.dim() == 2 else logits_or_pred
-        pred, target = pred.long().flatten(), target.long().flatten()
-        keep = target >= 0
-        idx = target[keep] * self.num_classes + pred[keep]
-        self.confusion += torch.bincount(idx, minlength=self.num_classes ** 2).view_as(self.confusion)
+        self.scores.update(*self._ids(logits_or_pred, target))
+
+    def forward(self, logits_or_pred: torch.Tensor, target: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The batch's values; the batch is accumulated too (as ``Metric.forward`` does)."""
+        return self._in_order(self.scores(*self._ids(logits_or_pred, target)))
 
     def compute(self) -> dict[str, torch.Tensor]:
-        cm = self.confusion.double()
-        tp = cm.diag()
-        true_n, pred_n = cm.sum(dim=1), cm.sum(dim=0)
-        present = (true_n + pred_n) > 0
-        precision = torch.where(pred_n > 0, tp / pred_n.clamp(min=1), torch.zeros_like(tp))
-        recall = torch.where(true_n > 0, tp / true_n.clamp(min=1), torch.zeros_like(tp))
-        denom = precision + recall
-        f1 = torch.where(denom > 0, 2 * precision * recall / denom.clamp(min=1e-12), torch.zeros_like(tp))
-        k = present.sum().clamp(min=1)
-        total = cm.sum().clamp(min=1)
-        return {"acc": (tp.sum() / total).float(),
-                "precision": (precision[present].sum() / k).float(),
-                "recall": (recall[present].sum() / k).float(),
-                "f1": (f1[present].sum() / k).float()}
+        with warnings.catch_warnings():  # an empty epoch: this metric has warned already
+            warnings.filterwarnings("ignore", "The ``compute`` method of metric", UserWarning)
+            return self._in_order(self.scores.compute())
+
+    @staticmethod
+    def _in_order(values: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """acc, precision, recall, f1 (a MetricCollection sorts its names)."""
+        return {name: values[name] for name in CLASS_METRICS}
+
+    def reset(self) -> None:
+        super().reset()
+        self.scores.reset()
+
+    @property
+    def update_count(self) -> int:
+        """Batches accumulated since the last reset, by ``update`` or ``forward``."""
+        return self.scores["acc"].update_count
+
+    @property
+    def update_called(self) -> bool:
+        return self.update_count > 0
+
+    @property
+    def metric_state(self) -> dict[str, torch.Tensor]:
+        """The four metrics' states, as ``{"acc.tp": ..., "precision.tp": ...}``."""
+        return {f"{name}.{key}": value for name, state in self.scores.metric_state.items()
+                for key, value in state.items()}
