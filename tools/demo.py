@@ -64,11 +64,14 @@ def fit(configs: list[str], frames: Path, ckpt_dir: Path, extra: list[str]) -> P
     return last
 
 
-def loggers(out: Path) -> str:
-    """configs/demo.yaml's loggers, writing under ``out`` (``out/version_N``) wherever it is."""
-    return json.dumps([{"class_path": f"pytorch_lightning.loggers.{name}",
-                        "init_args": {"save_dir": str(out.parent), "name": out.name}}
-                       for name in ("CSVLogger", "TensorBoardLogger")])
+def loggers(out: Path, config: Path = ROOT / "configs" / "demo.yaml") -> str:
+    """``config``'s loggers, writing under ``out`` (``out/version_N``) wherever it is."""
+    import yaml
+
+    listed = yaml.safe_load(config.read_text())["trainer"]["logger"]
+    return json.dumps([{"class_path": lg["class_path"],
+                        "init_args": {**lg.get("init_args", {}), "save_dir": str(out.parent),
+                                      "name": out.name}} for lg in listed])
 
 
 def main() -> int:
@@ -170,7 +173,7 @@ def transfer_step(out: Path, source_ckpt: Path, a: argparse.Namespace) -> dict:
     if not frames.exists():
         run("encode", synth, frames, "--jobs", a.jobs)
     configs = ["configs/transfer.yaml", "configs/demo_transfer.yaml"]
-    extra = ["--trainer.default_root_dir", str(tdir), "--trainer.logger", loggers(tdir),
+    extra = ["--trainer.default_root_dir", str(tdir), "--trainer.logger", loggers(tdir, ROOT / configs[-1]),
              "--quiet", "--stage", "transfer",
              "--transfer.source", str(source_ckpt)]
     model = fit(configs, frames, tdir / "checkpoints", extra)

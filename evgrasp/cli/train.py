@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import pydoc
 import sys
 import warnings
 from argparse import ArgumentError
@@ -43,6 +44,34 @@ def one_line(text: str) -> str:
     return " ".join(str(text).split())
 
 
+def share_logger_version(trainer_cfg: Any) -> None:
+    """Give the CSV and TensorBoard loggers of one run the same ``version_N``.
+
+    Each would pick the next free ``version_N`` itself, and the first creates its folder on the
+    way, so the second would land one higher. Here the next number free in all their folders is
+    written into their configs (where none was given) before they are built."""
+    loggers = trainer_cfg.get("logger") if trainer_cfg is not None else None
+    if not isinstance(loggers, list) or len(loggers) < 2:
+        return
+    from pytorch_lightning.loggers import CSVLogger, TensorBoardLogger
+
+    def versioned(lg: Any) -> bool:
+        cls = pydoc.locate(str(getattr(lg, "class_path", "")))
+        return isinstance(cls, type) and issubclass(cls, (CSVLogger, TensorBoardLogger))
+
+    todo = [lg for lg in loggers if versioned(lg) and lg.init_args.get("version") is None]
+    if len(todo) < 2:
+        return
+    taken = [-1]
+    for lg in todo:
+        root = Path(lg.init_args.get("save_dir") or ".") / str(lg.init_args.get("name") or "")
+        if root.is_dir():
+            taken += [int(d.name[8:]) for d in root.iterdir()
+                      if d.is_dir() and d.name.startswith("version_") and d.name[8:].isdigit()]
+    for lg in todo:
+        lg.init_args["version"] = max(taken) + 1
+
+
 def _build_cli_class():
     # pytorch_lightning is imported here so that `evgrasp --help` stays fast
     from pytorch_lightning.callbacks import ModelCheckpoint
@@ -55,15 +84,22 @@ def _build_cli_class():
     from evgrasp.training.trainer import EvgraspTrainer
 
     class EvgraspCLI(LightningCLI):
-        """The ``source`` stage: train/validate/test one model on frames files."""
+        """The ``source`` stage: train/validate/test one model on frames files.
+
+        Lightning is extended through its public hooks only (``parse_arguments``,
+        ``add_arguments_to_parser``, ``before_instantiate_classes``, ``instantiate_trainer``,
+        ``after_<subcommand>``); tests/test_lightning_api.py fails loudly if one of them changes.
+        """
 
         stage = "source"
+        #: the LightningModule of the stage (a later stage trains a subclass)
+        module_class: type = GraspModule
 
         def __init__(self, args: list[str], quiet: bool = False):
             self.quiet = quiet
             no_exit = {"exit_on_error": False}
             super().__init__(
-                GraspModule, GraspDataModule, args=args, seed_everything_default=0,
+                self.module_class, GraspDataModule, args=args, seed_everything_default=0,
                 trainer_class=EvgraspTrainer,
                 parser_kwargs={**no_exit, **{s: dict(no_exit) for s in SUBCOMMANDS}},
                 save_config_kwargs={"overwrite": True},
@@ -82,9 +118,16 @@ def _build_cli_class():
             for key in DATA_TO_MODEL:
                 parser.link_arguments(f"data.{key}", f"model.{key}", apply_on="instantiate")
 
-        def _parse_ckpt_path(self) -> None:
-            """With --ckpt_path the network is the checkpoint's: its model options replace the
-            config's, and the frames' classes must be the checkpoint's (checked before any work)."""
+        def parse_arguments(self, parser: LightningArgumentParser, args: Any) -> None:
+            super().parse_arguments(parser, args)
+            self.check_config()
+
+        def check_config(self) -> None:
+            """Check the parsed config before anything is built or printed.
+
+            With --ckpt_path the network is the checkpoint's: its model options replace the
+            config's, and the frames' classes must be the checkpoint's. (Lightning then merges
+            the checkpoint's hyperparameters into the model section too: the same values.)"""
             from evgrasp.models import MODELS
 
             sub = self.config.get("subcommand")
@@ -108,20 +151,15 @@ def _build_cli_class():
                 raise EvgraspError(f"{metas[0].path}: {metas[0].frame_shape[0]} channels, the model "
                                    f"in {ckpt} takes {hp.get('in_channels')}")
 
-        def _instantiate_trainer(self, config: dict[str, Any], callbacks: list) -> Any:
+        def instantiate_trainer(self, **kwargs: Any) -> Any:
+            trainer = super().instantiate_trainer(**kwargs)
             if self.subcommand != "fit":  # checkpointing is for training only
-                callbacks = [c for c in callbacks if not isinstance(c, ModelCheckpoint)]
-            return super()._instantiate_trainer(config, callbacks)
+                trainer.callbacks = [c for c in trainer.callbacks
+                                     if not isinstance(c, ModelCheckpoint)]
+            return trainer
 
-        def after_instantiate_classes(self) -> None:
-            # CSV and TensorBoard loggers each pick the next free version_N; the first one
-            # creates its folder on the way, so without this TensorBoard would land one higher
-            loggers = self.trainer.loggers
-            if len(loggers) > 1:
-                version = loggers[0].version
-                for lg in loggers[1:]:
-                    if getattr(lg, "_version", 0) is None:
-                        lg._version = version
+        def before_instantiate_classes(self) -> None:
+            share_logger_version(self.config[self.subcommand].trainer)
 
         def after_test(self) -> None:
             if not self.trainer.is_global_zero:

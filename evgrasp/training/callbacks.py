@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import sys
 import time
+from typing import Any
 
 import pytorch_lightning as pl
 import torch
@@ -15,24 +16,56 @@ from pytorch_lightning.utilities import rank_zero_info
 class GraspCheckpoint(ModelCheckpoint):
     """``ModelCheckpoint`` whose ``last.ckpt`` is rewritten at the end of every epoch.
 
-    Lightning 2.6 rewrites ``last.ckpt`` only when a top-k checkpoint was saved in the same step,
-    so after an epoch that did not improve the monitored value ``last.ckpt`` would be stale and
-    a resumed run would repeat epochs. Here it always holds the latest finished epoch.
+    Lightning (2.2-2.6) writes ``last.ckpt`` only when a top-k checkpoint is saved in the same
+    step ("a last.ckpt copy whenever a checkpoint file gets saved"), so after an epoch that did
+    not improve the monitored value ``last.ckpt`` would be stale and a resumed run would repeat
+    epochs. Here it always holds the latest finished epoch. Only public hooks and attributes are
+    used: saves made inside ModelCheckpoint's own epoch-end hooks are seen through
+    ``on_save_checkpoint``, and where one was made in this step ``last.ckpt`` is already new.
+    (``save_last="link"`` keeps Lightning's behaviour: the link follows the saved checkpoint.)
     """
 
-    def _refresh_last(self, trainer: pl.Trainer) -> None:
-        if self.save_last and not self._should_skip_saving_checkpoint(trainer):
-            self._save_last_checkpoint(trainer, self._monitor_candidates(trainer))
+    #: set while ModelCheckpoint's own hook runs / the step of a save made there
+    _in_parent_hook = False
+    _parent_saved_step: int | None = None
 
-    def on_train_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
-        super().on_train_epoch_end(trainer, pl_module)
-        if self._should_save_on_train_epoch_end(trainer):
-            self._refresh_last(trainer)
+    def on_save_checkpoint(self, trainer: pl.Trainer, pl_module: pl.LightningModule,
+                           checkpoint: dict[str, Any]) -> None:
+        super().on_save_checkpoint(trainer, pl_module, checkpoint)
+        if self._in_parent_hook:
+            self._parent_saved_step = trainer.global_step
+
+    def _parent(self, hook: str, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        self._in_parent_hook = True
+        try:
+            getattr(super(), hook)(trainer, pl_module)
+        finally:
+            self._in_parent_hook = False
 
     def on_validation_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
-        super().on_validation_end(trainer, pl_module)
-        if not self._should_save_on_train_epoch_end(trainer):
-            self._refresh_last(trainer)
+        self._parent("on_validation_end", trainer, pl_module)
+
+    def on_train_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        self._parent("on_train_epoch_end", trainer, pl_module)
+        self.refresh_last(trainer)
+
+    def last_path(self) -> str | None:
+        """Where ``last.ckpt`` goes (None before ``setup`` has resolved the folder)."""
+        if not self.dirpath:
+            return None
+        return os.path.join(self.dirpath, f"{self.CHECKPOINT_NAME_LAST}{self.FILE_EXTENSION}")
+
+    def refresh_last(self, trainer: pl.Trainer) -> None:
+        """Write ``last.ckpt`` unless Lightning just did (or nothing should be saved now)."""
+        path = self.last_path()
+        if self.save_last is not True or path is None or trainer.fast_dev_run:
+            return
+        if trainer.sanity_checking or trainer.state.fn != "fit":
+            return
+        if self._parent_saved_step == trainer.global_step:
+            return
+        self.last_model_path = path
+        trainer.save_checkpoint(path)
 
     def on_exception(self, trainer: pl.Trainer, pl_module: pl.LightningModule,
                      exception: BaseException) -> None:
@@ -44,7 +77,10 @@ class GraspCheckpoint(ModelCheckpoint):
             return
         if trainer.state.fn != "fit":
             return
-        path = os.path.join(self.dirpath, f"{self.CHECKPOINT_NAME_LAST}{self.FILE_EXTENSION}")
+        path = self.last_path()
+        if path is None:
+            return
+        self.last_model_path = path
         trainer.save_checkpoint(path)
         if trainer.is_global_zero:
             print(f"evgrasp: SIGTERM: training state saved to {path} (epoch "

@@ -253,10 +253,7 @@ def build_transfer_cli(base: type) -> type:
         """``evgrasp fit --stage transfer``: fine-tune the heads of a source model on new data."""
 
         stage = "transfer"
-
-        def add_core_arguments_to_parser(self, parser: LightningArgumentParser) -> None:
-            self.model_class = self._model_class = TransferGraspModule
-            super().add_core_arguments_to_parser(parser)
+        module_class = TransferGraspModule
 
         def add_arguments_to_parser(self, parser: LightningArgumentParser) -> None:
             super().add_arguments_to_parser(parser)
@@ -264,8 +261,8 @@ def build_transfer_cli(base: type) -> type:
             parser.add_lightning_class_args(IoUCurve, "iou_curve")
             parser.set_defaults({"transfer.verbose": not self.quiet})
 
-        def _parse_ckpt_path(self) -> None:
-            super()._parse_ckpt_path()
+        def check_config(self) -> None:
+            super().check_config()
             # fail before anything is built or printed: check the source against the config
             cfg = self.config[self.config.get("subcommand")]
             if self.config.get("subcommand") != "fit" or cfg.get("ckpt_path"):
