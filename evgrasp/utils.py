@@ -126,6 +126,45 @@ def stderr_is_terminal() -> bool:
     return sys.stderr.isatty()
 
 
+def wants_progress(quiet: bool = False) -> bool:
+    """A command's progress bar is shown on a terminal, unless ``--quiet``."""
+    return not quiet and stderr_is_terminal()
+
+
+class NoProgress:
+    """What :func:`progress` returns when the bar is off: takes the same calls, shows nothing."""
+
+    def update(self, n: float = 1) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self) -> NoProgress:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def progress(total: float | None = None, *, unit: str, desc: str | None = None,
+             enabled: bool = True, **options):
+    """Every command's progress bar: a tqdm bar on stderr counting ``unit``, or (``enabled``
+    false) a :class:`NoProgress`, without importing tqdm. ``options`` go to tqdm (``leave``,
+    ``unit_scale``, ``initial``, ``smoothing``). Use it as a context manager or call ``close``."""
+    if not enabled:
+        return NoProgress()
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit=unit, desc=desc, file=sys.stderr, **options)
+
+
+def join_or(items: Iterable[str]) -> str:
+    """``"a, b or c"`` (for messages and help texts that list choices)."""
+    items = list(items)
+    return items[0] if len(items) == 1 else f"{', '.join(items[:-1])} or {items[-1]}"
+
+
 def usable_cores() -> int:
     """CPU cores this process may run on (``taskset`` and cgroups included where visible)."""
     try:

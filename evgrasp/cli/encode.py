@@ -3,68 +3,87 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import gc
 import sys
 import warnings
 from pathlib import Path
 
+from evgrasp.cli.args import add_command, add_output_flags, add_paths
 from evgrasp.errors import EvgraspError
-from evgrasp.utils import stderr_is_terminal
+from evgrasp.utils import wants_progress
+
+QUIET = "no progress bar, no summary line"
+
+
+def encoder_defaults() -> dict[str, object]:
+    """``EncoderConfig``'s field defaults (the one place they are written), by field name."""
+    from evgrasp.encode.config import EncoderConfig
+
+    return {f.name: f.default for f in dataclasses.fields(EncoderConfig)}
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    enc = subparsers.add_parser(
-        "encode", help="encode recordings into an HDF5 frames file (frequency, SAE, LIF)",
-        description="Encode INPUT (a recording, or a directory of .aedat/.aedat3/.aedat4/.npy "
+    from evgrasp.io import DEFAULT_CHUNK
+    from evgrasp.io.formats import READ_EXTENSIONS
+    from evgrasp.labels import DEFAULT_TOLERANCE_US
+    from evgrasp.video import video_choices
+
+    d = encoder_defaults()
+    enc = add_command(
+        subparsers, "encode", cmd_encode,
+        help="encode recordings into an HDF5 frames file (frequency, SAE, LIF)",
+        description=f"Encode INPUT (a recording, or a directory of {'/'.join(READ_EXTENSIONS)} "
                     "recordings) into OUTPUT.h5: one frame per window, labels from NAME.csv "
                     "beside each recording, class order from classes.txt if present.")
-    enc.add_argument("input", type=Path, metavar="INPUT")
-    enc.add_argument("output", type=Path, metavar="OUTPUT.h5")
-    enc.add_argument("--window-ms", type=float, default=20.0, help="window length (default 20)")
+    add_paths(enc, ("input", "INPUT"), ("output", "OUTPUT.h5"))
+    # the defaults are EncoderConfig's, the help shows them (argparse's %(default))
+    enc.add_argument("--window-ms", type=float, default=d["window_us"] / 1000,
+                     help="window length (default %(default)g)")
     enc.add_argument("--stride-ms", type=float, default=None,
                      help="start-to-start distance of windows (default: the window)")
     enc.add_argument("--start-us", type=int, default=None,
                      help="start of window 0 in microseconds (default: the first event)")
-    enc.add_argument("--channels", default="frequency,sae,lif",
-                     help="comma-separated encodings, in channel order (default frequency,sae,lif)")
-    enc.add_argument("--lif-leak", type=float, default=0.02, metavar="PER_MS",
-                     help="LIF leak per millisecond (default 0.02)")
-    enc.add_argument("--lif-weight", type=float, default=1.0, help="LIF input weight (default 1)")
-    enc.add_argument("--lif-threshold", type=float, default=1.2,
-                     help="LIF spike threshold (default 1.2)")
-    enc.add_argument("--lif-reset-radius", type=int, default=2, metavar="PX",
-                     help="a spike resets V within this many pixels (default 2: a 5 x 5 square)")
+    enc.add_argument("--channels", default=",".join(d["channels"]),
+                     help="comma-separated encodings, in channel order (default %(default)s)")
+    enc.add_argument("--lif-leak", type=float, default=d["lif_leak_per_ms"], metavar="PER_MS",
+                     help="LIF leak per millisecond (default %(default)g)")
+    enc.add_argument("--lif-weight", type=float, default=d["lif_weight"],
+                     help="LIF input weight (default %(default)g)")
+    enc.add_argument("--lif-threshold", type=float, default=d["lif_threshold"],
+                     help="LIF spike threshold (default %(default)g)")
+    side = 2 * d["lif_reset_radius"] + 1
+    enc.add_argument("--lif-reset-radius", type=int, default=d["lif_reset_radius"], metavar="PX",
+                     help=f"a spike resets V within this many pixels (default %(default)d: a "
+                          f"{side} x {side} square)")
     labels = enc.add_mutually_exclusive_group()
     labels.add_argument("--labels", type=Path, default=None, metavar="FILE.csv",
                         help="labels CSV of a single recording (default: INPUT's .csv beside it)")
     labels.add_argument("--no-labels", action="store_true", help="attach no labels")
-    enc.add_argument("--label-tolerance-ms", type=float, default=20.0,
-                     help="latest label at most this long before a window's end (default 20)")
+    enc.add_argument("--label-tolerance-ms", type=float, default=DEFAULT_TOLERANCE_US / 1000,
+                     help="latest label at most this long before a window's end "
+                          "(default %(default)g)")
     enc.add_argument("--jobs", type=int, default=None, metavar="N",
                      help="recordings of a directory encoded in N processes (default: one per "
                           "usable core, at most one per recording)")
-    enc.add_argument("--chunk", type=int, default=1_000_000, metavar="N",
-                     help="events read per chunk (memory bound; default 1000000)")
-    enc.add_argument("--force", action="store_true", help="overwrite OUTPUT if it exists")
-    enc.add_argument("--quiet", action="store_true", help="no progress bar, no summary line")
-    enc.set_defaults(func=cmd_encode)
+    enc.add_argument("--chunk", type=int, default=DEFAULT_CHUNK, metavar="N",
+                     help="events read per chunk (memory bound; default %(default)d)")
+    add_output_flags(enc, "OUTPUT", quiet=QUIET)
 
-    show = subparsers.add_parser(
-        "show", help="write frames as PNG images or an MP4 video, labels drawn",
+    show = add_command(
+        subparsers, "show", cmd_show,
+        help="write frames as PNG images or an MP4 video, labels drawn",
         description="Write frames of FRAMES.h5, channels side by side with the label's box and "
                     "grasp rectangles, as OUT/frame_NNNNNN.png (OUT a directory) or as a video "
-                    "(OUT ending .mp4 or .avi).")
-    show.add_argument("frames", type=Path, metavar="FRAMES.h5")
-    show.add_argument("out", type=Path, metavar="OUT")
+                    f"(OUT ending {video_choices()}).")
+    add_paths(show, ("frames", "FRAMES.h5"), ("out", "OUT"))
     show.add_argument("--start", type=int, default=0, help="first frame (default 0)")
     show.add_argument("--stop", type=int, default=None, help="stop before this frame (default: end)")
     show.add_argument("--every", type=int, default=1, metavar="N", help="every Nth frame (default 1)")
     show.add_argument("--fps", type=float, default=None,
                       help="video frame rate (default: real time, 1 s / stride / N)")
     show.add_argument("--scale", type=int, default=1, help="integer zoom (default 1)")
-    show.add_argument("--force", action="store_true", help="overwrite OUT if it exists")
-    show.add_argument("--quiet", action="store_true", help="no progress bar, no summary line")
-    show.set_defaults(func=cmd_show)
+    add_output_flags(show, "OUT", quiet=QUIET)
 
 
 def ms_to_us(name: str, ms: float | None) -> int | None:
@@ -99,7 +118,7 @@ def cmd_encode(args: argparse.Namespace) -> int:
         warnings.simplefilter("ignore" if args.quiet else "always", RecoveryWarning)
         summary = encode_file(args.input, args.output, cfg, labels=labels,
                               label_tolerance_us=tolerance, force=args.force, jobs=args.jobs,
-                              progress=stderr_is_terminal() and not args.quiet,
+                              progress=wants_progress(args.quiet),
                               chunk_events=args.chunk)
     if not args.quiet:
         late = f", {summary.n_late} late events" if summary.n_late else ""
@@ -116,7 +135,7 @@ def cmd_show(args: argparse.Namespace) -> int:
 
     n = show(args.frames, args.out, start=args.start, stop=args.stop, every=args.every,
              fps=args.fps, scale=args.scale, force=args.force,
-             progress=stderr_is_terminal() and not args.quiet)
+             progress=wants_progress(args.quiet))
     if not args.quiet:
         print(f"wrote {args.out}: {n} frames", file=sys.stdout)
     return 0

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from evgrasp.cli.args import add_output_flags
+
 
 def _channels(text: str) -> tuple[str, ...]:
     names = tuple(n.strip() for n in text.split(","))
@@ -37,8 +39,7 @@ def _common(p: argparse.ArgumentParser, window_help: str) -> None:
     p.add_argument("--allow-unlabelled", action="store_true",
                    help="import frames without annotation as unlabelled (class -1) instead of "
                         "failing")
-    p.add_argument("--force", action="store_true", help="overwrite OUT.h5 if it exists")
-    p.add_argument("--quiet", action="store_true", help="no progress bar, no summary line")
+    add_output_flags(p, "OUT.h5", quiet="no progress bar, no summary line")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

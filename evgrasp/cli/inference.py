@@ -13,62 +13,67 @@ import warnings
 from collections.abc import Iterator
 from pathlib import Path
 
+from evgrasp.cli.args import add_command, add_output_flags, add_paths, add_quiet
 from evgrasp.errors import EvgraspError
-from evgrasp.utils import atomic_output, stderr_is_terminal
+from evgrasp.utils import atomic_output, progress, wants_progress
+
+MODEL = ("model", "MODEL", "Lightning .ckpt or exported .onnx")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser(
-        "predict", help="class and grasp box per window of a frames file or recording",
+    from evgrasp.io.formats import readable_titles
+    from evgrasp.video import video_choices
+
+    formats = readable_titles()
+    p = add_command(
+        subparsers, "predict", cmd_predict,
+        help="class and grasp box per window of a frames file or recording",
         description="Predict every window of INPUT (a frames file, or a raw recording encoded "
                     "with the encoder settings stored in MODEL) and write one CSV row per window.")
-    p.add_argument("model", type=Path, metavar="MODEL", help="Lightning .ckpt or exported .onnx")
-    p.add_argument("input", type=Path, metavar="INPUT", help="frames file (.h5) or recording")
+    add_paths(p, MODEL, ("input", "INPUT", f"frames file (.h5) or recording ({formats})"))
     p.add_argument("--out", type=Path, metavar="CSV", help="write the rows here (default: stdout)")
     p.add_argument("--render", type=Path, metavar="VIDEO|DIR",
-                   help="draw frames with boxes: .mp4/.avi/.mkv video, anything else a PNG folder")
+                   help=f"draw frames with boxes: {video_choices('/')} video, anything else a "
+                        "PNG folder")
     p.add_argument("--render-scale", type=float, default=2.0, metavar="X",
-                   help="picture size in sensor pixels times X (default 2)")
+                   help="picture size in sensor pixels times X (default %(default)g)")
     p.add_argument("--labels", type=Path, metavar="CSV",
                    help="labels of a raw recording (default: RECORDING.csv beside it, if present)")
     p.add_argument("--batch-size", type=_positive, default=32, metavar="N",
-                   help="windows per inference call (default 32)")
-    p.add_argument("--force", action="store_true", help="overwrite --out / --render outputs")
+                   help="windows per inference call (default %(default)d)")
+    add_output_flags(p, force="overwrite --out / --render outputs")
     _model_options(p)
-    p.set_defaults(func=cmd_predict)
 
-    e = subparsers.add_parser(
-        "export", help="export a checkpoint to ONNX (needs evgrasp[deploy])",
+    e = add_command(
+        subparsers, "export", cmd_export, help="export a checkpoint to ONNX (needs evgrasp[deploy])",
         description="Write MODEL.ckpt as ONNX (dynamic batch axis; encoder settings, class names, "
                     "input and sensor size in the metadata) and check it against PyTorch.")
-    e.add_argument("model", type=Path, metavar="CKPT")
-    e.add_argument("out", type=Path, metavar="OUT.onnx")
+    add_paths(e, ("model", "CKPT"), ("out", "OUT.onnx"))
     e.add_argument("--opset", type=_positive, metavar="N", help="ONNX opset (default: exporter's)")
     e.add_argument("--no-verify", action="store_true", help="skip the ONNX Runtime comparison")
     e.add_argument("--int8-dense", action="store_true",
                    help="store the dense layers' weights as int8 (faster at batch 1, outputs "
                         "within 0.02 of PyTorch instead of 1e-4)")
-    e.add_argument("--force", action="store_true", help="overwrite OUT.onnx if it exists")
-    e.add_argument("--quiet", action="store_true", help="no summary line, no warnings")
-    e.set_defaults(func=cmd_export)
+    add_output_flags(e, "OUT.onnx", quiet="no summary line, no warnings")
 
-    s = subparsers.add_parser(
-        "stream", help="classify a live DV stream or a replayed recording window by window",
-        description="SOURCE is a recording (replayed at its real speed) or tcp://HOST:PORT (a "
-                    "DV network stream). Windows the model cannot keep up with are dropped and "
+    s = add_command(
+        subparsers, "stream", cmd_stream,
+        help="classify a live DV stream or a replayed recording window by window",
+        description=f"SOURCE is a recording ({formats}; replayed at its real speed) or "
+                    "tcp://HOST:PORT (a DV network stream). Windows the model cannot keep up with are dropped and "
                     "counted; latency percentiles are printed at the end.")
     s.add_argument("source", metavar="SOURCE", help="recording path or tcp://HOST:PORT")
-    s.add_argument("model", type=Path, metavar="MODEL", help="Lightning .ckpt or exported .onnx")
+    add_paths(s, MODEL)
     s.add_argument("--as-fast-as-possible", action="store_true",
                    help="replay without waiting for the recording's clock (nothing is dropped)")
     s.add_argument("--speed", type=float, default=1.0, metavar="X",
-                   help="replay X times real speed (default 1)")
+                   help="replay X times real speed (default %(default)g)")
     s.add_argument("--json", action="store_true", help="one JSON object per window, then a summary")
     s.add_argument("--queue-size", type=_positive, default=2, metavar="N",
-                   help="windows that may wait for the model before the oldest is dropped (default 2)")
+                   help="windows that may wait for the model before the oldest is dropped "
+                        "(default %(default)d)")
     s.add_argument("--max-windows", type=_positive, metavar="N", help="stop after N windows")
     _model_options(s)
-    s.set_defaults(func=cmd_stream)
 
 
 def _positive(text: str) -> int:
@@ -96,7 +101,7 @@ def _model_options(parser: argparse.ArgumentParser) -> None:
                              "CPU has bf16 units (AMX / AVX512-BF16), else fp32")
     parser.add_argument("--threads", type=_positive, metavar="N",
                         help="inference threads (default: all usable cores)")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar, summary or warnings")
+    add_quiet(parser, "no progress bar, summary or warnings")
 
 
 @contextlib.contextmanager
@@ -157,11 +162,8 @@ def cmd_predict(args: argparse.Namespace) -> int:
         writer.writeheader()
         sink = (FrameSink(args.render, 1e6 / info.stride_us, args.force)
                 if args.render is not None else None)
-        bar = None
-        if stderr_is_terminal() and not args.quiet:
-            from tqdm import tqdm
-
-            bar = tqdm(total=info.n_windows, unit="window", desc="predict", file=sys.stderr)
+        bar = progress(info.n_windows, unit="window", desc="predict",
+                       enabled=wants_progress(args.quiet))
         n = n_labelled = n_correct = 0
         iou_sum = 0.0
         try:
@@ -181,15 +183,13 @@ def cmd_predict(args: argparse.Namespace) -> int:
                                         row["prob"], preds.box[i], true_class, truth, iou,
                                         args.render_scale))
                 n += len(preds)
-                if bar is not None:
-                    bar.update(len(preds))
+                bar.update(len(preds))
         except BaseException:
             if sink is not None:
                 sink.close(ok=False)
             raise
         finally:
-            if bar is not None:
-                bar.close()
+            bar.close()
         if sink is not None:
             sink.close(ok=True)
         if args.out is None:

@@ -8,38 +8,36 @@ import json
 import sys
 import warnings
 from collections.abc import Iterator
-from pathlib import Path
 
 import numpy as np
 
+from evgrasp.cli.args import add_command, add_output_flags, add_paths, add_quiet
 from evgrasp.errors import EvgraspError
 from evgrasp.events import Events
 from evgrasp.io import DEFAULT_CHUNK, Recording, RecoveryWarning, open_recording, write_recording
-from evgrasp.utils import stderr_is_terminal
+from evgrasp.io.formats import output_descriptions, readable_titles
+from evgrasp.utils import progress, wants_progress
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    info = subparsers.add_parser("info", help="format, sensor, event count and timing of a file")
-    info.add_argument("path", type=Path, help="AEDAT 2.0/3.1/4.0 or .npy recording")
+    info = add_command(subparsers, "info", cmd_info,
+                       help="format, sensor, event count and timing of a file")
+    add_paths(info, ("path", None, f"{readable_titles()} recording"))
     info.add_argument("--json", action="store_true", help="print one JSON object")
     _common(info)
-    info.set_defaults(func=cmd_info)
 
-    convert = subparsers.add_parser(
-        "convert", help="convert a recording (format by OUT's extension)",
-        description="Convert IN to OUT: .aedat = AEDAT 2.0, .aedat3 = 3.1, .aedat4 = 4.0, "
-                    ".npy = structured array (with a .npy.json sidecar).")
-    convert.add_argument("input", type=Path, metavar="IN")
-    convert.add_argument("output", type=Path, metavar="OUT")
-    convert.add_argument("--force", action="store_true", help="overwrite OUT if it exists")
+    convert = add_command(subparsers, "convert", cmd_convert,
+                          help="convert a recording (format by OUT's extension)",
+                          description=f"Convert IN to OUT: {output_descriptions()}.")
+    add_paths(convert, ("input", "IN"), ("output", "OUT"))
+    add_output_flags(convert, "OUT")
     _common(convert)
-    convert.set_defaults(func=cmd_convert)
 
 
 def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--chunk", type=int, default=DEFAULT_CHUNK, metavar="N",
-                        help=f"events per chunk read (memory bound; default {DEFAULT_CHUNK})")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar, no warnings")
+                        help="events per chunk read (memory bound; default %(default)d)")
+    add_quiet(parser, "no progress bar, no warnings")
 
 
 @contextlib.contextmanager
@@ -65,12 +63,10 @@ def _reporting(quiet: bool) -> Iterator[None]:
 def _progress(rec: Recording, chunk: int, quiet: bool) -> Iterator[Events]:
     if chunk < 1:
         raise EvgraspError(f"--chunk must be at least 1, not {chunk}")
-    if quiet or not stderr_is_terminal():
+    if not wants_progress(quiet):
         yield from rec.chunks(chunk)
         return
-    from tqdm import tqdm
-
-    with tqdm(desc=rec.path.name, unit="ev", unit_scale=True, leave=False) as bar:
+    with progress(desc=rec.path.name, unit="ev", unit_scale=True, leave=False) as bar:
         for events in rec.chunks(chunk):
             bar.update(len(events))
             yield events

@@ -5,12 +5,14 @@ from __future__ import annotations
 import argparse
 import sys
 
-from evgrasp.utils import stderr_is_terminal
+from evgrasp.cli.args import add_command, add_output_flags
+from evgrasp.utils import wants_progress
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser(
-        "synth", help="generate synthetic DAVIS346 grasp recordings (AEDAT 4.0 + labels)",
+    p = add_command(
+        subparsers, "synth", run,
+        help="generate synthetic DAVIS346 grasp recordings (AEDAT 4.0 + labels)",
         description="Write NAME.aedat4 + NAME.csv per recording, classes.txt and manifest.json "
                     "into OUT_DIR. Same options and seed give identical files; a rerun skips "
                     "recordings already complete.")
@@ -33,10 +35,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "table, motion and noise, several grasps (default egrasp)")
     p.add_argument("--jobs", type=int, default=1, help="worker processes (default 1); the files "
                    "do not depend on it")
-    p.add_argument("--force", action="store_true", help="regenerate every recording, "
-                   "overwriting files")
-    p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
-    p.set_defaults(func=run)
+    add_output_flags(p, force="regenerate every recording, overwriting files",
+                     quiet="no progress bar or summary")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -46,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
                         seconds=args.seconds, seed=args.seed, light=args.light,
                         domain=args.domain, class_seed=args.class_seed)
     manifest = generate_dataset(args.out_dir, opts, jobs=args.jobs, force=args.force,
-                                progress=stderr_is_terminal() and not args.quiet)
+                                progress=wants_progress(args.quiet))
     if not args.quiet:
         recs = manifest["recordings"]
         total = sum(r["events"] for r in recs)

@@ -12,10 +12,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from evgrasp.channels import CHANNELS
 from evgrasp.framesfile import FramesWriter
 from evgrasp.utils import atomic_output
-
-CHANNELS = ("frequency", "sae", "lif")
 
 
 def toy_frame(class_id: int, box: Sequence[int], size: tuple[int, int]) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""Event encoders (REFERENCE section 2): frequency, SAE and LIF frames over time windows.
+"""Event encoders (docs/encoding.md): frequency, SAE and LIF frames over time windows.
 
 ``EncoderConfig`` holds the parameters, ``StreamEncoder`` encodes a stream window by window
 (state carried across pushes), ``encode_events`` a whole in-memory batch and ``encode_file``

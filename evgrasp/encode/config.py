@@ -1,4 +1,4 @@
-"""The encoder's parameters (REFERENCE section 2), recorded as attributes of every frames file."""
+"""The encoder's parameters (docs/encoding.md), recorded as attributes of every frames file."""
 
 from __future__ import annotations
 
@@ -8,10 +8,8 @@ from typing import Any
 
 import numpy as np
 
+from evgrasp.channels import CHANNELS
 from evgrasp.errors import EvgraspError
-
-#: every encoding the kernels know, in the model's default channel order
-CHANNELS = ("frequency", "sae", "lif")
 
 
 def parse_channels(value: str | tuple[str, ...] | list[str]) -> tuple[str, ...]:

@@ -1,4 +1,4 @@
-"""Encode recordings into an HDF5 frames file (REFERENCE section 4), with their labels."""
+"""Encode recordings into an HDF5 frames file (docs/formats.md), with their labels."""
 
 from __future__ import annotations
 
@@ -20,13 +20,17 @@ from evgrasp.encode.config import EncoderConfig
 from evgrasp.encode.stream import StreamEncoder
 from evgrasp.errors import EvgraspError, FormatError
 from evgrasp.framesfile import FramesWriter, read_compressed
+from evgrasp.io.base import DEFAULT_CHUNK
+from evgrasp.io.formats import READ_EXTENSIONS
 from evgrasp.labels import DEFAULT_TOLERANCE_US, GraspLabels, read_classes_txt, read_labels_csv
 from evgrasp.utils import atomic_output, prefetch, usable_cores
+from evgrasp.utils import progress as progress_bar
 
-#: extensions of the recordings taken from a directory INPUT
-RECORDING_EXTENSIONS = (".aedat", ".aedat3", ".aedat4", ".npy")
+#: extensions of the recordings taken from a directory INPUT: every readable format's (the
+#: registry's, so every file ``evgrasp convert`` writes)
+RECORDING_EXTENSIONS = READ_EXTENSIONS
 #: events per chunk read from a recording
-CHUNK_EVENTS = 1_000_000
+CHUNK_EVENTS = DEFAULT_CHUNK
 #: frames read back per block when a worker's result is appended
 COPY_BLOCK = 256
 
@@ -221,7 +225,8 @@ def encode_file(input_path: str | os.PathLike, output_path: str | os.PathLike,
     jobs = min(usable_cores(), len(sources)) if jobs is None else jobs
     summary = EncodeSummary(output_path)
     attrs = {**cfg.to_attrs(), "label_tolerance_us": int(label_tolerance_us)}
-    bar = _progress_bar(progress)
+    bar = progress_bar(unit="ev", unit_scale=True, desc="encode", smoothing=0.1,
+                       enabled=progress)
     work = parts_dir(output_path) if len(sources) > 1 else None
     with atomic_output(output_path, force=force) as tmp:
         with FramesWriter(tmp, cfg.channels, sources[0].sensor_size, classes=classes,
@@ -310,19 +315,3 @@ def _read_back(part: str, window_us: int, bar) -> Iterator:
                 yield read_compressed(frames, a, a + len(ts)), ts, ts + window_us
     bar.update(n_events)
     return n_events, n_late
-
-
-class _NoBar:
-    def update(self, n: int) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
-
-
-def _progress_bar(show: bool):
-    if not show:
-        return _NoBar()
-    from tqdm import tqdm
-
-    return tqdm(unit="ev", unit_scale=True, desc="encode", smoothing=0.1)

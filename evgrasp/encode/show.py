@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import shutil
 from pathlib import Path
 
 import cv2
@@ -12,9 +11,9 @@ import numpy as np
 
 from evgrasp.errors import EvgraspError
 from evgrasp.framesfile import read_meta
-from evgrasp.utils import atomic_output
+from evgrasp.utils import progress as progress_bar
+from evgrasp.video import FrameWriter
 
-VIDEO_EXTENSIONS = {".mp4": "mp4v", ".avi": "MJPG"}
 HEADER_PX = 14
 BOX_COLOUR = (0, 255, 0)        # BGR: axis-aligned grasp box
 OPENING_COLOUR = (0, 0, 255)    # edges p1->p2 and p3->p4 (along the gripper's opening)
@@ -74,8 +73,9 @@ def selected_frames(n_frames: int, start: int = 0, stop: int | None = None, ever
 def show(frames_path: str | os.PathLike, out: str | os.PathLike, start: int = 0,
          stop: int | None = None, every: int = 1, fps: float | None = None, scale: int = 1,
          force: bool = False, progress: bool = False) -> int:
-    """Write the selected frames as ``OUT/frame_NNNNNN.png`` or as one video (OUT ending .mp4
-    or .avi, OpenCV); returns the number of frames written. ``fps`` defaults to real time."""
+    """Write the selected frames as ``OUT/frame_NNNNNN.png`` (NNNNNN: the frame's index) or
+    as one video (OUT ending with a :data:`~evgrasp.video.VIDEO_CODECS` extension, OpenCV);
+    returns the number of frames written. ``fps`` defaults to real time."""
     meta = read_meta(frames_path)
     out = Path(out)
     if scale < 1:
@@ -86,55 +86,24 @@ def show(frames_path: str | os.PathLike, out: str | os.PathLike, start: int = 0,
         fps = 1e6 / (stride_us * every)
     if fps <= 0:
         raise EvgraspError(f"--fps must be positive, not {fps}")
-    video = out.suffix.lower() in VIDEO_EXTENSIONS
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(indices), unit="frame", desc="show")
-    with h5py.File(meta.path, "r") as f, atomic_output(out, force=force) as tmp:
+    with (progress_bar(len(indices), unit="frame", desc="show", enabled=progress) as bar,
+          h5py.File(meta.path, "r") as f, _ShowWriter(out, fps, force=force) as writer):
         frames = f["frames"]
         class_id = f["labels/class_id"][:]
         bboxes = f["labels/bbox"][:]
         offsets = f["labels/grasp_offsets"][:]
         grasps = f["labels/grasps"]
         t_start = f["t_start_us"][:]
-        writer = None
-        # OpenCV picks the container by the file name's extension
-        tmp_video = tmp.with_name(tmp.name + out.suffix) if video else None
-        if not video:
-            tmp.mkdir()
-        try:
-            for i in indices:
-                cid = int(class_id[i])
-                label = meta.classes[cid] if 0 <= cid < len(meta.classes) else ""
-                header = f"#{i}  t=+{(t_start[i] - t_start[0]) / 1000:.1f} ms  {label}".rstrip()
-                rects = grasps[offsets[i]:offsets[i + 1]] if offsets[i + 1] > offsets[i] else None
-                image = render_frame(frames[i], meta.channels, header,
-                                     bboxes[i] if cid >= 0 else None, rects, scale)
-                if video:
-                    if writer is None:
-                        fourcc = cv2.VideoWriter_fourcc(*VIDEO_EXTENSIONS[out.suffix.lower()])
-                        writer = cv2.VideoWriter(os.fspath(tmp_video), fourcc, float(fps),
-                                                 (image.shape[1], image.shape[0]))
-                        if not writer.isOpened():
-                            raise EvgraspError(f"{out}: OpenCV cannot write this video format")
-                    writer.write(image)
-                elif not cv2.imwrite(os.fspath(tmp / f"frame_{i:06d}.png"), image):
-                    raise EvgraspError(f"{out}: cannot write PNG images here")
-                if bar is not None:
-                    bar.update(1)
-            if writer is not None:
-                writer.release()
-                writer = None
-                os.replace(tmp_video, tmp)
-            if out.is_dir() and force:
-                shutil.rmtree(out)  # os.replace cannot replace a non-empty directory
-        finally:
-            if writer is not None:
-                writer.release()
-            if tmp_video is not None and tmp_video.exists():
-                tmp_video.unlink()
-            if bar is not None:
-                bar.close()
+        for i in indices:
+            cid = int(class_id[i])
+            label = meta.classes[cid] if 0 <= cid < len(meta.classes) else ""
+            header = f"#{i}  t=+{(t_start[i] - t_start[0]) / 1000:.1f} ms  {label}".rstrip()
+            rects = grasps[offsets[i]:offsets[i + 1]] if offsets[i + 1] > offsets[i] else None
+            writer.write(render_frame(frames[i], meta.channels, header,
+                                      bboxes[i] if cid >= 0 else None, rects, scale), index=i)
+            bar.update(1)
     return len(indices)
+
+
+class _ShowWriter(FrameWriter):
+    png_error = "cannot write PNG images here"

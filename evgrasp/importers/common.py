@@ -27,13 +27,12 @@ from typing import Any
 import cv2
 import h5py
 import numpy as np
-from tqdm import tqdm
 
 from evgrasp.errors import EvgraspError, FormatError
 from evgrasp.framesfile import FramesWriter
 from evgrasp.importers.rects import GraspFile, check_inside, parse_grasp_file
 from evgrasp.labels import read_classes_txt
-from evgrasp.utils import atomic_output, stderr_is_terminal
+from evgrasp.utils import atomic_output, progress, wants_progress
 
 IMAGE_SUFFIXES = frozenset({".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm"})
 #: canonical channel name -> folder names accepted for it (compared without regard to case)
@@ -329,7 +328,7 @@ def _channel_names(release: Release, first: np.ndarray, opts: ImportOptions, pat
 
 
 def write_release(release: Release, out: str | os.PathLike, opts: ImportOptions) -> dict[str, Any]:
-    """Write the release's frames and labels as a frames file (REFERENCE s.4), atomically.
+    """Write the release's frames and labels as a frames file (docs/formats.md), atomically.
 
     Every image must have the first frame's size and channel count (and ``opts.size`` if
     given); every rectangle's centre must lie inside the frame. Returns a summary.
@@ -358,8 +357,8 @@ def write_release(release: Release, out: str | os.PathLike, opts: ImportOptions)
         with FramesWriter(tmp, channels, (w, h), classes=release.classes, attrs=attrs) as writer:
             for name in release.sources:
                 writer.add_source(name)
-            with tqdm(total=len(release.entries), unit="frame", desc=f"import {release.dataset}",
-                      disable=opts.quiet or not stderr_is_terminal(), leave=False) as bar:
+            with progress(len(release.entries), unit="frame", desc=f"import {release.dataset}",
+                          enabled=wants_progress(opts.quiet), leave=False) as bar:
                 for start in range(0, len(release.entries), BATCH):
                     batch = release.entries[start:start + BATCH]
                     _append_batch(writer, batch, start, first, folders, opts.grayscale, window)

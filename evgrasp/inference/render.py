@@ -6,18 +6,13 @@ Predicted box and class in red, true boxes and class in green. The picture is th
 
 from __future__ import annotations
 
-import os
-import tempfile
 from collections.abc import Sequence
-from pathlib import Path
 
 import cv2
 import numpy as np
 
-from evgrasp.errors import EvgraspError
-from evgrasp.utils import atomic_output
+from evgrasp.video import FrameWriter
 
-VIDEO_CODECS = {".mp4": "mp4v", ".avi": "MJPG", ".mkv": "mp4v"}
 PRED_BGR = (40, 40, 255)
 TRUE_BGR = (60, 220, 60)
 
@@ -65,74 +60,9 @@ def draw(frame: np.ndarray, sensor_size: tuple[int, int], pred_class: str, prob:
     return img
 
 
-class FrameSink:
-    """Writes annotated images to ``path``: a video for .mp4/.avi/.mkv, else a folder of PNGs.
+class FrameSink(FrameWriter):
+    """Writes annotated images to ``path``: a video for a :data:`~evgrasp.video.VIDEO_CODECS`
+    extension, else a folder of PNGs (:class:`evgrasp.video.FrameWriter`: nothing appears at
+    ``path`` until :meth:`close` after a successful run)."""
 
-    Nothing appears at ``path`` until :meth:`close` after a successful run (the video is made in
-    a temporary file beside it, the PNGs in a temporary folder).
-    """
-
-    def __init__(self, path: str | os.PathLike, fps: float, force: bool = False):
-        self.path = Path(path)
-        self.fps = float(fps)
-        self.count = 0
-        self._atomic = atomic_output(self.path, force=force)
-        self._tmp = self._atomic.__enter__()
-        self.is_video = self.path.suffix.lower() in VIDEO_CODECS
-        self._writer = None
-        self._video_tmp: Path | None = None
-        if not self.is_video:
-            self._tmp.mkdir()
-
-    def write(self, image: np.ndarray) -> None:
-        if self.is_video:
-            if self._writer is None:
-                fd, name = tempfile.mkstemp(suffix=self.path.suffix, dir=self.path.parent,
-                                            prefix=f".{self.path.stem}.")
-                os.close(fd)
-                self._video_tmp = Path(name)
-                codec = cv2.VideoWriter_fourcc(*VIDEO_CODECS[self.path.suffix.lower()])
-                h, w = image.shape[:2]
-                self._writer = cv2.VideoWriter(name, codec, self.fps, (w, h))
-                if not self._writer.isOpened():
-                    self._abort()
-                    raise EvgraspError(f"{self.path}: OpenCV cannot write this video format")
-            self._writer.write(image)
-        elif not cv2.imwrite(str(self._tmp / f"frame_{self.count:06d}.png"), image):
-            raise EvgraspError(f"{self.path}: cannot write PNG images there")
-        self.count += 1
-
-    def _abort(self) -> None:
-        if self._writer is not None:
-            self._writer.release()
-            self._writer = None
-        if self._video_tmp is not None and self._video_tmp.exists():
-            self._video_tmp.unlink()
-
-    def close(self, ok: bool = True) -> None:
-        """Finish (``ok``) or discard what was written."""
-        if self._writer is not None:
-            self._writer.release()
-            self._writer = None
-        if ok and self.is_video:
-            if self._video_tmp is None:
-                self.close(ok=False)
-                raise EvgraspError(f"{self.path}: no windows to render; no video written")
-            umask = os.umask(0)
-            os.umask(umask)
-            os.chmod(self._video_tmp, 0o666 & ~umask)  # mkstemp made it private
-            os.replace(self._video_tmp, self._tmp)
-        self._abort()
-        if ok:
-            self._atomic.__exit__(None, None, None)
-        else:
-            try:
-                self._atomic.__exit__(EvgraspError, EvgraspError("aborted"), None)
-            except EvgraspError:
-                pass
-
-    def __enter__(self) -> FrameSink:
-        return self
-
-    def __exit__(self, exc_type, *rest) -> None:
-        self.close(ok=exc_type is None)
+    empty_video_error = "no windows to render; no video written"

@@ -12,6 +12,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+from evgrasp.channels import CHANNELS
 from evgrasp.errors import EvgraspError
 
 
@@ -20,9 +21,9 @@ class InferenceWarning(UserWarning):
 
 
 #: defaults for hyperparameters that older checkpoints may lack
-DEFAULT_INPUT_SIZE = (224, 224)  # (H, W), CSA-AIncepNet's input (REFERENCE s.5)
+DEFAULT_INPUT_SIZE = (224, 224)  # (H, W), CSA-AIncepNet's input (docs/models.md)
 DEFAULT_SENSOR_SIZE = (346, 260)  # (W, H), DAVIS346
-DEFAULT_CHANNELS = ("frequency", "sae", "lif")
+DEFAULT_CHANNELS = CHANNELS  # the encoder's channels (evgrasp.channels), in its order
 
 #: ONNX metadata_props key marking a file exported by ``evgrasp export``
 ONNX_FORMAT_KEY = "evgrasp_format"
@@ -103,7 +104,7 @@ class ModelSpec:
         if not encoder:
             defaulted.append("encoder")
             encoder = {}
-        # settings the run did not record take the encoder's defaults (REFERENCE s.2)
+        # settings the run did not record take the encoder's defaults (docs/encoding.md)
         encoder = {**_default_encoder(), **_plain(dict(encoder))}
         n_in = hparams.get("in_channels")
         if "channels" not in (hparams.get("encoder") or {}) and isinstance(n_in, int) and n_in > 0:

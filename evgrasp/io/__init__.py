@@ -16,6 +16,7 @@ from evgrasp.errors import EvgraspError
 from evgrasp.events import Events
 from evgrasp.io.base import DEFAULT_CHUNK, Recording, RecoveryWarning
 from evgrasp.io.detect import detect_format, format_for_output
+from evgrasp.io.formats import get_format
 from evgrasp.utils import atomic_output
 
 __all__ = ["open_recording", "write_recording", "read_events", "detect_format",
@@ -23,17 +24,9 @@ __all__ = ["open_recording", "write_recording", "read_events", "detect_format",
 
 
 def open_recording(path: str | os.PathLike) -> Recording:
-    """Open an event file for streaming; the reader is picked by the file's magic line."""
-    fmt = detect_format(path)
-    if fmt == "aedat2":
-        from evgrasp.io.aedat2 import Aedat2Recording as cls
-    elif fmt == "aedat3":
-        from evgrasp.io.aedat3 import Aedat3Recording as cls
-    elif fmt == "aedat4":
-        from evgrasp.io.aedat4 import Aedat4Recording as cls
-    else:
-        from evgrasp.io.npy import NpyRecording as cls
-    return cls(path)
+    """Open an event file for streaming; the reader is the registered format's
+    (:mod:`evgrasp.io.formats`) whose magic line starts the file."""
+    return get_format(detect_format(path)).reader_class()(path)
 
 
 def read_events(path: str | os.PathLike) -> Events:
@@ -46,38 +39,32 @@ def read_events(path: str | os.PathLike) -> Events:
 def write_recording(path: str | os.PathLike, chunks: Iterable[Events] | Events,
                     sensor_size: tuple[int, int], camera: str = "", force: bool = True,
                     module: str = "evgrasp") -> int:
-    """Write events to ``path`` in the format its extension names; returns the event count.
+    """Write events to ``path`` in the format its extension names (the registry's
+    :data:`~evgrasp.io.formats.WRITE_EXTENSIONS`); returns the event count.
 
-    ``.aedat`` = AEDAT 2.0, ``.aedat3`` = 3.1, ``.aedat4`` = 4.0 (time-sorted events), ``.npy`` =
-    structured array plus a ``.npy.json`` sidecar with size and camera. ``module`` names the
-    writing program where the format has a field for it (AEDAT 4.0's ``originalModuleName``).
-    The file appears only when complete (temporary file renamed); ``force=False`` refuses an
-    existing file.
+    ``.aedat`` (or ``.aedat2``) = AEDAT 2.0, ``.aedat3`` = 3.1, ``.aedat4`` = 4.0 (time-sorted
+    events), ``.npy`` = structured array plus a ``.npy.json`` sidecar with size and camera.
+    ``module`` names the writing program where the format has a field for it (AEDAT 4.0's
+    ``originalModuleName``). The file appears only when complete (temporary file renamed);
+    ``force=False`` refuses an existing file.
     """
     path = Path(path)
-    fmt = format_for_output(path)
+    fmt = get_format(format_for_output(path))
     sensor_size = (int(sensor_size[0]), int(sensor_size[1]))
     if isinstance(chunks, Events):
         chunks = [chunks]
     checked = _checked(path, chunks, sensor_size)
     with atomic_output(path, force=force) as tmp:
-        if fmt == "aedat2":
-            from evgrasp.io.aedat2 import write_aedat2 as write
-        elif fmt == "aedat3":
-            from evgrasp.io.aedat3 import write_aedat3 as write
-        elif fmt == "aedat4":
-            from evgrasp.io.aedat4 import write_aedat4 as write
-        else:
-            from evgrasp.io.npy import write_npy as write
+        write = fmt.writer_function()
         try:
-            total = (write(tmp, checked, sensor_size, camera, module) if fmt == "aedat4"
+            total = (write(tmp, checked, sensor_size, camera, module) if fmt.writer_names_module
                      else write(tmp, checked, sensor_size, camera))
         except EvgraspError as exc:
             # a writer refusing the events names the file it writes: the temporary one
             if type(exc) is EvgraspError and str(tmp) in str(exc):
                 raise EvgraspError(str(exc).replace(str(tmp), str(path))) from None
             raise
-        if fmt == "npy":
+        if fmt.name == "npy":
             from evgrasp.io.npy import sidecar_path, write_sidecar
 
             with atomic_output(sidecar_path(path), force=True) as side:

@@ -6,15 +6,17 @@ import os
 from pathlib import Path
 
 from evgrasp.errors import FormatError
+from evgrasp.io.formats import FORMAT_NAMES, REGISTRY, WRITE_EXTENSIONS, output_choices
 
-FORMATS = ("aedat2", "aedat3", "aedat4", "npy")
+#: (from :mod:`evgrasp.io.formats`, the registry) the format names
+FORMATS = FORMAT_NAMES
 #: output extension -> format written by :func:`evgrasp.io.write_recording`
-EXTENSIONS = {".aedat": "aedat2", ".aedat2": "aedat2", ".aedat3": "aedat3", ".aedat4": "aedat4",
-              ".npy": "npy"}
+EXTENSIONS = WRITE_EXTENSIONS
 
 
 def detect_format(path: str | os.PathLike) -> str:
-    """"aedat2" | "aedat3" | "aedat4" | "npy" from the magic line; FormatError otherwise."""
+    """The name of the registered format whose magic line starts the file ("aedat2", "aedat3",
+    "aedat4", "npy"); FormatError otherwise."""
     path = Path(path)
     try:
         with open(path, "rb") as f:
@@ -27,16 +29,11 @@ def detect_format(path: str | os.PathLike) -> str:
         raise FormatError(path, f"cannot read: {exc.strerror or exc}") from None
     if not head:
         raise FormatError(path, "file is empty", 0)
-    if head.startswith(b"\x93NUMPY"):
-        return "npy"
+    for fmt in REGISTRY:
+        if fmt.readable and head.startswith(fmt.magic):
+            return fmt.name
     if head.startswith(b"#!AER-DAT"):
         version = head[9:12]
-        if version == b"2.0":
-            return "aedat2"
-        if version == b"3.1":
-            return "aedat3"
-        if version == b"4.0":
-            return "aedat4"
         shown = head[:16].split(b"\n")[0].strip().decode("latin1")
         if version == b"3.0":
             raise FormatError(path, f"AEDAT 3.0 ({shown!r}) is not supported; convert it with "
@@ -50,6 +47,5 @@ def format_for_output(path: str | os.PathLike) -> str:
     """The format that a file named ``path`` is written in (by its extension)."""
     suffix = Path(path).suffix.lower()
     if suffix not in EXTENSIONS:
-        raise FormatError(path, f"unknown output extension {suffix!r} (use .aedat for AEDAT 2.0, "
-                                ".aedat3, .aedat4 or .npy)")
+        raise FormatError(path, f"unknown output extension {suffix!r} (use {output_choices()})")
     return EXTENSIONS[suffix]

@@ -23,6 +23,7 @@ from evgrasp.synth.look import Look, draw_look
 from evgrasp.synth.objects import DOMAINS, ObjectClass, make_class
 from evgrasp.synth.scene import SENSOR_SIZE, Scene, make_trajectory, project
 from evgrasp.utils import atomic_output
+from evgrasp.utils import progress as progress_bar
 
 #: bump when the same options would give different files (2: per-recording looks, the
 #: class seed, the generator's name and version in each AEDAT 4.0 file)
@@ -277,10 +278,8 @@ def generate_dataset(out_dir: str | Path, opts: SynthOptions, jobs: int = 1,
     entries = dict(done)
     _write_json(out_dir / "manifest.json", _manifest(opts, classes, entries, order, False))
     todo = [s for s in specs if s.name not in done]
-    from tqdm import tqdm
-
-    bar = tqdm(total=len(specs), initial=len(specs) - len(todo), unit="rec", desc="synth",
-               disable=not progress)
+    bar = progress_bar(len(specs), initial=len(specs) - len(todo), unit="rec", desc="synth",
+                       enabled=progress)
     try:
         if jobs == 1 or len(todo) <= 1:
             for s in todo:
