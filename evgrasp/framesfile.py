@@ -1,4 +1,4 @@
-"""The HDF5 frames file (REFERENCE section 4): the contract between encode/import and training.
+"""The HDF5 frames file (docs/formats.md): the contract between encode/import and training.
 
 Layout: ``frames`` uint8 (N, C, H, W), one chunk per frame; ``t_start_us``/``t_end_us`` int64 (N,);
 ``recording`` int32 (N,) index into the attribute ``sources``; ``labels/class_id`` int32 (N,)

@@ -1,4 +1,4 @@
-"""Grasp labels of a recording: the CSV contract of REFERENCE section 3.
+"""Grasp labels of a recording: the CSV contract of docs/formats.md.
 
 A CSV beside a recording, header ``t_us,class,x1,y1,x2,y2,x3,y3,x4,y4``, one row per oriented
 grasp rectangle (corners in sensor pixels, top-left origin, p1->p2 along the gripper's opening).

@@ -1,4 +1,4 @@
-"""The Numba encoders against a plain NumPy/Python reference of REFERENCE section 2."""
+"""The Numba encoders against a plain NumPy/Python reference of docs/encoding.md."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The shared labels module: classes.txt and the window -> label rule of REFERENCE section 3."""
+"""The shared labels module: classes.txt and the window -> label rule of docs/formats.md."""
 
 from __future__ import annotations
 

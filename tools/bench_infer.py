@@ -5,9 +5,10 @@ CPU's measured matmul peak.
 
     .venv/bin/python tools/bench_infer.py [--threads 2] [--sizes 224,96] [--repeats 60]
 
-Windows are the 20 ms windows of a real DAVIS346 recording (../shared/data), each pushed through
-a StreamEncoder and then predicted, timed end to end: back to back, and paced at one window per
-20 ms as a camera delivers them. Prints a Markdown table.
+Windows are the 20 ms windows of a real DAVIS346 recording (the optional test data of
+docs/development.md), each pushed through a StreamEncoder and then predicted, timed end to end:
+back to back, and paced at one window per 20 ms as a camera delivers them. Prints a Markdown
+table.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""A PyTorch Dataset over the labelled frames of one or more frames files (REFERENCE section 4).
+"""A PyTorch Dataset over the labelled frames of one or more frames files (docs/formats.md).
 
 Labels (class ids, every grasp rectangle's axis-aligned box) are read once, up front; the frames
 are read lazily, from an HDF5 handle that each process (DataLoader worker, DDP rank) opens for

@@ -6,8 +6,8 @@ draws one generator per item from ``(seed, epoch, index)``: the same augmented i
 DataLoader worker and any DDP rank). Geometry moves the pixels and every grasp rectangle together;
 the axis-aligned boxes the model regresses are recomputed from the moved rectangles and clipped
 (:func:`boxes_of`). The event transforms change the frequency / SAE / LIF channels the way extra or
-missing events would have changed the encoders' output (formulas of ``docs/architecture.md``,
-"The encode contract"); they work on the frame as given, so after a resize one frame pixel stands
+missing events would have changed the encoders' output (formulas of ``docs/encoding.md``,
+"The three encodings"); they work on the frame as given, so after a resize one frame pixel stands
 for the sensor pixels it covers (a rate per frame pixel, not per sensor pixel).
 """
 

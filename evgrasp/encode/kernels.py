@@ -1,4 +1,4 @@
-"""Numba kernels: one pass over the events computes every requested encoding (REFERENCE s.2).
+"""Numba kernels: one pass over the events computes every requested encoding (docs/encoding.md).
 
 The state lives in plain NumPy arrays owned by the caller (:class:`~evgrasp.encode.StreamEncoder`),
 so a stream can be fed in chunks of any size with byte-identical results. Per pixel ``p``

@@ -1,7 +1,7 @@
 """Importers for the released datasets: E-Grasp and Neuro-Grasp frames and grasp labels.
 
-Both turn a release folder into a frames file (REFERENCE s.4); see the README, "Importing" for
-the layouts they expect.
+Both turn a release folder into a frames file (docs/formats.md); see docs/datasets.md for the
+layouts they expect.
 """
 
 from evgrasp.importers.common import ImportOptions

@@ -1,6 +1,6 @@
 """Importer for the E-Grasp release (Li et al. 2020): 91 objects, frames of 20 ms windows.
 
-Expected layout (see the README, "Importing")::
+Expected layout (see docs/datasets.md)::
 
     DIR/
       classes.txt                  optional: one class name per line, fixes the class order
@@ -43,7 +43,7 @@ from evgrasp.importers.common import (
     write_release,
 )
 
-#: E-Grasp frames encode 20 ms windows (REFERENCE s.7)
+#: E-Grasp frames encode 20 ms windows (docs/datasets.md)
 EGRASP_WINDOW_US = 20_000
 IMAGE_FOLDER_PREFIXES = ("image", "frame")
 NO_FRAMES = ("no frames (expected channel folders frequency/ sae/ lif/, an images/ folder or "

@@ -1,6 +1,6 @@
 """Importer for the Neuro-Grasp release (Cao et al. 2022): DAVIS346 event frames, several grasps.
 
-Expected layout (see the README, "Importing")::
+Expected layout (see docs/datasets.md)::
 
     DIR/
       classes.txt              optional: one class name per line, fixes the class order

@@ -4,7 +4,7 @@ kernel.
 Each packet is a 28-byte header (int16 type, int16 source, int32 eventSize, eventTSOffset,
 eventTSOverflow, eventCapacity, eventNumber, eventValid) and ``eventCapacity * eventSize``
 bytes. Polarity events (type 1, 8 bytes): uint32 data (bit 0 valid, 1 polarity, 2-16 y,
-17-31 x) + int32 timestamp; full time = ``(eventTSOverflow << 31) | timestamp`` (REFERENCE s.1).
+17-31 x) + int32 timestamp; full time = ``(eventTSOverflow << 31) | timestamp`` (docs/formats.md).
 Packets of several polarity events are decoded together, so per-packet Python work is small.
 """
 
