@@ -1,9 +1,10 @@
 """AEDAT 2.0 (jAER) with the DAVIS address layout, decoded by a Numba kernel over big blocks.
 
-Layout (docs/formats.md): big-endian uint32 address + int32 timestamp. Address bit 31 set =
-APS/IMU sample, bit 10 set = external input event (both skipped and counted); bits 30-22 raw y,
-21-12 raw x, 11 polarity. jAER's origin is bottom-left with x mirrored, so top-left coordinates
-are ``x = W-1-raw_x``, ``y = H-1-raw_y``. The 32-bit timestamp is unwrapped across wraps.
+Layout (docs/formats.md): big-endian uint32 address + 32-bit timestamp (jAER writes an int32;
+read as uint32 and unwrapped across wraps). Address bit 31 set = APS/IMU sample, bit 10 set =
+external input event (both skipped and counted); bits 30-22 raw y, 21-12 raw x, 11 polarity.
+jAER's origin is bottom-left with x mirrored, so top-left coordinates are ``x = W-1-raw_x``,
+``y = H-1-raw_y``.
 """
 
 from __future__ import annotations
