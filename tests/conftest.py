@@ -14,6 +14,27 @@ SHARED_DATA = Path(os.environ.get("EVGRASP_SHARED_DATA", ROOT.parent / "shared" 
 EVGRASP = Path(sys.executable).with_name("evgrasp")
 
 
+#: session fixtures that train a model with the real Lightning code: every test using one (directly
+#: or through another fixture) is marked ``slow`` (left out of ``make test-fast``)
+SLOW_FIXTURES = frozenset({"infer_data"})
+
+
+#: the tests ``-m`` / ``--deselect`` left out of this session (read by test_tiers)
+DESELECTED = pytest.StashKey[list]()
+
+
+@pytest.hookimpl(tryfirst=True)  # before ``-m`` deselects by marker
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    for item in items:
+        if SLOW_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)
+
+
+def pytest_deselected(items: list[pytest.Item]) -> None:
+    for item in items:
+        item.config.stash.setdefault(DESELECTED, []).append(item)
+
+
 def shared_file(name: str) -> Path:
     """Path of a real recording in ../shared/data; skips the test when it is absent."""
     path = SHARED_DATA / name
@@ -35,6 +56,31 @@ def dvxplorer_aedat4() -> Path:
 @pytest.fixture
 def davis346_header_only() -> Path:
     return shared_file("davis346_header_only_tonic.aedat")
+
+
+@pytest.fixture(scope="session")
+def infer_data(tmp_path_factory) -> dict[str, Path]:
+    """Real inputs of the inference tests, made once per session (see test_infer_support):
+    ``frames`` (a labelled frames file encoded from the real DAVIS346 recording), ``ckpt`` (a
+    checkpoint of it trained for 3 steps by the real Lightning code), ``recording``, ``root``.
+
+    Training makes it slow: every test using it is marked ``slow`` (:data:`SLOW_FIXTURES`).
+    """
+    from test_infer_support import make_frames_file, train_checkpoint
+
+    rec = shared_file("davis346_aestream.aedat4")
+    root = tmp_path_factory.mktemp("infer")
+    frames = make_frames_file(rec, root / "frames.h5")
+    return {"frames": frames, "ckpt": train_checkpoint(frames, root / "model.ckpt"),
+            "recording": rec, "root": root}
+
+
+@pytest.fixture(scope="session")
+def exported_onnx(infer_data) -> tuple[Path, str]:
+    """``infer_data``'s checkpoint exported once per session by the real ``evgrasp export`` to
+    ``root/model.onnx``: the file and the command's stderr (shared by the ONNX test modules)."""
+    out = infer_data["root"] / "model.onnx"
+    return out, run_cli("export", infer_data["ckpt"], out, check=True).stderr
 
 
 def run_cli(*args: str | os.PathLike, check: bool = False, timeout: float = 600,

@@ -87,6 +87,7 @@ def test_encode_options_and_labels(tmp_path, davis346_aedat4):
         assert (cls >= 0).sum() == 4
 
 
+@pytest.mark.slow  # CLI subprocesses (--durations: over 1.2 s)
 def test_labels_beside_the_recording_are_found(tmp_path):
     rec = tmp_path / "take.npy"
     ev = make_recording(rec, 1)
@@ -98,6 +99,7 @@ def test_labels_beside_the_recording_are_found(tmp_path):
     assert read_meta(out).n_labelled == 0
 
 
+@pytest.mark.slow  # CLI subprocesses (--durations: over 1.2 s)
 def test_directory_input_in_parallel_is_identical(tmp_path):
     data = tmp_path / "data"
     data.mkdir()
@@ -153,6 +155,7 @@ def _resumed(proc) -> int:
     return int(line.split(" resumed from")[0].rsplit("(", 1)[1]) if " resumed from" in line else 0
 
 
+@pytest.mark.slow  # CLI subprocesses (--durations: over 1.2 s)
 @pytest.mark.parametrize("jobs", ["1", "2"])
 def test_an_interrupted_directory_encode_resumes(tmp_path, jobs):
     """A run that stops at a damaged recording keeps the finished ones; the same command run
@@ -184,6 +187,7 @@ def test_an_interrupted_directory_encode_resumes(tmp_path, jobs):
         np.testing.assert_array_equal(got[key], want[key], err_msg=key)
 
 
+@pytest.mark.slow  # CLI subprocesses (--durations: over 1.2 s)
 def test_resumed_parts_must_match_the_recording_and_the_settings(tmp_path):
     from evgrasp.encode.encode_file import parts_dir
 
@@ -255,6 +259,7 @@ def test_bad_labels_csv(tmp_path, davis346_aedat4, content, needle):
     assert not out.exists() and not list(tmp_path.glob(".o.h5*"))
 
 
+@pytest.mark.slow  # CLI subprocesses (--durations: over 1.2 s)
 def test_missing_or_unknown_inputs(tmp_path):
     out = tmp_path / "o.h5"
     assert_clean_error(run_cli("encode", tmp_path / "none.aedat4", out), "none.aedat4", "no such file")
@@ -267,6 +272,7 @@ def test_missing_or_unknown_inputs(tmp_path):
     assert not out.exists()
 
 
+@pytest.mark.slow  # CLI subprocesses (--durations: over 1.2 s)
 def test_directory_with_unlisted_class_or_mixed_sensors(tmp_path):
     data = tmp_path / "data"
     data.mkdir()

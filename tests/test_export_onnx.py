@@ -11,21 +11,16 @@ import onnx
 import pytest
 import torch
 from conftest import assert_clean_error, run_cli
-from test_infer_support import CLASSES, INPUT_SIZE, exported_onnx, infer_inputs
+from test_infer_support import CLASSES, INPUT_SIZE
 
 from evgrasp.errors import EvgraspError
 from evgrasp.inference import Predictor
 from evgrasp.inference.onnx_export import TOLERANCE
 
 
-@pytest.fixture(scope="session")
-def infer_data(tmp_path_factory):
-    return infer_inputs(tmp_path_factory)
-
-
 @pytest.fixture(scope="module")
-def exported(infer_data):
-    out, stderr = exported_onnx(infer_data)
+def exported(exported_onnx):
+    out, stderr = exported_onnx
     assert "max |ONNX - PyTorch|" in stderr
     return out
 

@@ -253,6 +253,7 @@ def make_neurograsp(root: Path, n=4, size=(320, 240), style="cornell", images="I
     return expected
 
 
+@pytest.mark.slow  # CLI subprocesses (--durations: over 1.2 s)
 def test_neurograsp_cornell_several_grasps_classes_from_frame_classes_csv(tmp_path):
     expected = make_neurograsp(tmp_path)
     (tmp_path / "Images_rgb").mkdir()  # RGB images beside: Images_dvs_bg is preferred
@@ -316,6 +317,7 @@ def test_unannotated_frames_fail_unless_allowed(tmp_path):
     np.testing.assert_array_equal(data["labels/grasp_offsets"], [0, 1, 1, 1])
 
 
+@pytest.mark.slow  # CLI subprocesses (--durations: over 1.2 s)
 def test_existing_output_needs_force(tmp_path):
     make_egrasp(tmp_path / "rel", objects=("mug",), frames=1)
     out = tmp_path / "out.h5"
@@ -381,6 +383,7 @@ def test_malformed_release_exit_2_names_the_file_and_leaves_no_output(tmp_path, 
     assert not out.parent.exists() or not any(out.parent.iterdir())
 
 
+@pytest.mark.slow  # CLI subprocesses (--durations: over 1.2 s)
 def test_malformed_neurograsp_label_mismatch_through_cli(tmp_path):
     make_neurograsp(tmp_path / "rel", n=2, style="labelbox")
     bad = tmp_path / "rel" / "Annotations_dvs" / "000001.txt"
@@ -433,6 +436,7 @@ def _stderr_on_a_terminal(*args) -> tuple[int, str]:
     return proc.returncode, b"".join(chunks).decode(errors="replace")
 
 
+@pytest.mark.slow  # CLI subprocesses (--durations: over 1.2 s)
 def test_progress_bar_on_a_terminal_only_and_quiet_silences_it(tmp_path):
     make_egrasp(tmp_path / "rel", objects=("mug",), frames=2)
     rc, err = _stderr_on_a_terminal("import", "egrasp", tmp_path / "rel", tmp_path / "a.h5")

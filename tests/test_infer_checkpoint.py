@@ -8,16 +8,11 @@ import numpy as np
 import pytest
 import torch
 from conftest import assert_clean_error, run_cli
-from test_infer_support import CLASSES, INPUT_SIZE, infer_inputs, train_checkpoint
+from test_infer_support import CLASSES, INPUT_SIZE, train_checkpoint
 
 from evgrasp.errors import EvgraspError
 from evgrasp.inference import InferenceWarning, Predictor
 from evgrasp.inference.checkpoint import load_checkpoint, read_checkpoint
-
-
-@pytest.fixture(scope="session")
-def infer_data(tmp_path_factory):
-    return infer_inputs(tmp_path_factory)
 
 
 def test_spec_and_weights_come_from_the_checkpoint(infer_data):

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 from conftest import assert_clean_error, run_cli, shared_file
-from test_infer_support import CLASSES, INPUT_SIZE, infer_inputs, write_labels_csv
+from test_infer_support import CLASSES, INPUT_SIZE, write_labels_csv
 
 from evgrasp.errors import EvgraspError
 from evgrasp.hardware import cpu_info, installed, resolve_inference
@@ -21,11 +21,6 @@ from evgrasp.inference.render import FrameSink, draw
 from evgrasp.inference.sources import open_input
 from evgrasp.io import read_events
 from evgrasp.labels import rect_to_bbox
-
-
-@pytest.fixture(scope="session")
-def infer_data(tmp_path_factory):
-    return infer_inputs(tmp_path_factory)
 
 
 def _rows(path) -> list[dict[str, str]]:

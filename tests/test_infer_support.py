@@ -1,8 +1,9 @@
 """Real inputs for the inference tests: a frames file encoded from a real DAVIS346 recording,
 labelled, and a checkpoint written by the real training code (GraspModule + Lightning Trainer).
 
-Other test_infer*/test_export*/test_stream* modules import the helpers below; the checkpoint is
-trained once per session (a few CPU steps at a 32 x 32 input).
+Other test_infer*/test_export*/test_stream* modules import the helpers below; conftest's session
+fixtures ``infer_data`` (the checkpoint trained once per session: a few CPU steps at a 32 x 32
+input) and ``exported_onnx`` build on them.
 """
 
 from __future__ import annotations
@@ -11,7 +12,6 @@ import warnings
 from pathlib import Path
 
 import numpy as np
-import pytest
 import torch
 
 from evgrasp.encode import EncoderConfig, StreamEncoder
@@ -53,7 +53,7 @@ def make_frames_file(recording: Path, out: Path) -> Path:
 
 
 def write_labels_csv(recording: Path, out: Path) -> Path:
-    """Labels CSV (REFERENCE s.3) for a recording, one rectangle every 5 ms."""
+    """Labels CSV (docs/formats.md) for a recording, one rectangle every 5 ms."""
     events = read_events(recording)
     t_first, t_last = int(events.t[0]), int(events.t[-1])
     mid = (t_first + t_last) // 2
@@ -95,45 +95,6 @@ def train_checkpoint(frames: Path, ckpt: Path, steps: int = 3, drop_hparams: tup
         trainer.fit(module, datamodule=dm)
         trainer.save_checkpoint(ckpt)
     return ckpt
-
-
-_CACHE: dict[str, dict[str, Path]] = {}
-
-
-def infer_inputs(tmp_path_factory) -> dict[str, Path]:
-    """``frames`` (labelled frames file), ``ckpt`` (trained checkpoint), ``recording``, ``root``.
-
-    Made once per session and shared by every inference test module (each wraps this in a
-    session fixture of its own).
-    """
-    if "data" not in _CACHE:
-        from conftest import shared_file
-
-        rec = shared_file("davis346_aestream.aedat4")
-        root = tmp_path_factory.mktemp("infer")
-        frames = make_frames_file(rec, root / "frames.h5")
-        _CACHE["data"] = {"frames": frames, "ckpt": train_checkpoint(frames, root / "model.ckpt"),
-                          "recording": rec, "root": root}
-    return _CACHE["data"]
-
-
-@pytest.fixture(scope="session")
-def infer_data(tmp_path_factory) -> dict[str, Path]:
-    return infer_inputs(tmp_path_factory)
-
-
-_EXPORT_STDERR: dict[Path, str] = {}
-
-
-def exported_onnx(data: dict[str, Path]) -> tuple[Path, str]:
-    """``data``'s checkpoint exported once per session by the real ``evgrasp export`` to
-    ``root/model.onnx``: the file and the command's stderr (shared by the ONNX test modules)."""
-    from conftest import run_cli
-
-    out = data["root"] / "model.onnx"
-    if out not in _EXPORT_STDERR:
-        _EXPORT_STDERR[out] = run_cli("export", data["ckpt"], out, check=True).stderr
-    return out, _EXPORT_STDERR[out]
 
 
 def test_fixture_checkpoint_is_a_lightning_checkpoint(infer_data):

@@ -327,6 +327,7 @@ def test_stopping_early_and_reading_again(tmp_path):
     assert rec.stats["events"] == len(ev)
 
 
+@pytest.mark.slow  # CLI subprocesses (--durations: over 1.2 s)
 def test_cli_one_line_for_the_flip_and_a_warning_for_a_cut(tmp_path, davis346_aedat4):
     data = bytearray(davis346_aedat4.read_bytes())
     cut = tmp_path / "cut.aedat4"

@@ -27,6 +27,7 @@ def test_info_text_and_header_only_file(davis346_header_only):
     assert info["events"] == 0 and info["t_start_us"] is None
 
 
+@pytest.mark.slow  # CLI subprocesses (--durations: over 1.2 s)
 def test_convert_chain_keeps_every_event(davis346_aedat4, tmp_path):
     src = davis346_aedat4
     for name in ("a.aedat", "b.aedat3", "c.npy", "d.aedat4"):
@@ -38,6 +39,7 @@ def test_convert_chain_keeps_every_event(davis346_aedat4, tmp_path):
         "DAVIS346_00000104"
 
 
+@pytest.mark.slow  # CLI subprocesses (--durations: over 1.2 s)
 def test_convert_refuses_existing_output_without_force(davis346_aedat4, tmp_path):
     out = tmp_path / "x.aedat3"
     run_cli("convert", davis346_aedat4, out, "--quiet", check=True)
@@ -45,6 +47,7 @@ def test_convert_refuses_existing_output_without_force(davis346_aedat4, tmp_path
     run_cli("convert", davis346_aedat4, out, "--force", "--quiet", check=True)
 
 
+@pytest.mark.slow  # CLI subprocesses (--durations: over 1.2 s)
 def test_cli_bad_input_is_one_line_and_status_2(tmp_path):
     empty = tmp_path / "empty.aedat4"
     empty.write_bytes(b"")
@@ -60,6 +63,7 @@ def test_cli_bad_input_is_one_line_and_status_2(tmp_path):
     assert not (tmp_path / "o.txt").exists()
 
 
+@pytest.mark.slow  # CLI subprocesses (--durations: over 1.2 s)
 @pytest.mark.parametrize("command", ["convert", "encode", "synth"])
 def test_an_output_that_cannot_be_created_is_one_line(davis346_aedat4, tmp_path, command):
     """A file where OUTPUT's folder should be, or a folder where nothing can be created:
@@ -76,6 +80,7 @@ def test_an_output_that_cannot_be_created_is_one_line(davis346_aedat4, tmp_path,
         assert_clean_error(run_cli(*args[command]), "/proc/")
 
 
+@pytest.mark.slow  # CLI subprocesses (--durations: over 1.2 s)
 def test_truncated_tail_is_a_warning_not_an_error(davis346_aedat4, tmp_path):
     out = tmp_path / "t.aedat"
     run_cli("convert", davis346_aedat4, out, "--quiet", check=True)
@@ -86,6 +91,7 @@ def test_truncated_tail_is_a_warning_not_an_error(davis346_aedat4, tmp_path):
     assert run_cli("info", "--quiet", out, check=True).stderr == ""
 
 
+@pytest.mark.slow  # CLI subprocesses (--durations: over 1.2 s)
 def test_cli_start_up_hides_scipy_from_numba_only_while_numba_loads():
     """The command imports Numba without its SciPy checks (start-up time), yet SciPy imports
     normally afterwards and our kernels compile without Numba's BLAS support."""

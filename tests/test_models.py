@@ -22,9 +22,21 @@ def n_params(module: torch.nn.Module) -> int:
 
 
 def test_parameter_count_matches_table_1():
-    # Table I: "Total Parameters 15.7M" for 91 classes at 224 x 224
+    """Table I says "Total Parameters 15.7M" for 91 classes at 224 x 224; the model has
+    16,331,183, 631,183 (4.0 %) more.
+
+    The two channel sharpening attention blocks are where the difference seems to come from:
+    their 1x1 convolutions from 2C to C channels (weights and biases) hold 131,328 (C = 256) +
+    461,280 (C = 480) = 592,608 parameters, and without them the model has 15,738,575, which
+    is what "15.7M" rounds. Table I gives those convolutions as "Same as input" filters (so C,
+    as built here); why the paper's total leaves them out is not said, so the count is pinned
+    to this implementation of Table I's layers, not to the paper's figure.
+    """
     model = CSAAIncepNet(91)
-    assert abs(n_params(model) - 15.7e6) / 15.7e6 < 0.05
+    assert n_params(model) == 16_331_183
+    csa = [m for m in model.backbone if isinstance(m, ChannelSharpeningAttention)]
+    assert [n_params(m) for m in csa] == [131_328, 461_280]
+    assert round((n_params(model) - 131_328 - 461_280) / 1e6, 1) == 15.7
     # almost all of it in the two dense layers after the flatten (480 x 14 x 14 features)
     assert model.num_features == 480 * 14 * 14
     dense = model.cls_head[0].weight.numel() + model.box_head[0].weight.numel()

@@ -10,7 +10,6 @@ import h5py
 import numpy as np
 import pytest
 from conftest import assert_clean_error, run_cli
-from test_infer_support import exported_onnx, infer_inputs
 
 from evgrasp.errors import EvgraspError
 from evgrasp.inference import Predictor
@@ -19,14 +18,9 @@ from evgrasp.inference.onnx_export import TOLERANCE
 ov = pytest.importorskip("openvino")
 
 
-@pytest.fixture(scope="session")
-def infer_data(tmp_path_factory):
-    return infer_inputs(tmp_path_factory)
-
-
 @pytest.fixture(scope="module")
-def exported(infer_data):
-    return exported_onnx(infer_data)[0]
+def exported(exported_onnx):
+    return exported_onnx[0]
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +46,7 @@ def test_openvino_fp32_agrees_with_pytorch_like_onnx_runtime(exported, infer_dat
 
 
 def test_openvino_bf16_stays_within_bf16_rounding(exported, infer_data, frames):
-    """Same tolerance as PyTorch's bf16 path (README): probabilities 0.05, boxes 3 % of 346."""
+    """Same tolerance as PyTorch's bf16 path (docs/inference.md): probabilities 0.05, boxes 3 % of 346."""
     a = Predictor.from_checkpoint(infer_data["ckpt"]).predict_frames(frames)
     b = Predictor.from_checkpoint(exported, runtime="openvino",
                                   precision="bf16").predict_frames(frames)
@@ -117,7 +111,7 @@ def test_an_unknown_openvino_precision_is_refused(exported):
 
 @pytest.mark.parametrize("runtime", ["onnxruntime", "openvino"])
 def test_an_onnx_model_runs_without_importing_pytorch(exported, infer_data, runtime, tmp_path):
-    """README: .onnx files do not import PyTorch (a deployment may not have it)."""
+    """docs/inference.md: .onnx files do not import PyTorch (a deployment may not have it)."""
     import subprocess
     import sys
 

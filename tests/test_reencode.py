@@ -138,6 +138,7 @@ def test_missing_recording_or_labels_and_bad_ranges_are_clear_errors(dataset, tm
             replace(EventAugment(), **bad).check()
 
 
+@pytest.mark.slow  # a real `evgrasp fit`
 def test_fit_with_reencode_through_the_cli(dataset, tmp_path):
     """A real (short) training run whose training frames come from the events."""
     base = ["fit", "--config", ROOT / "configs" / "egrasp.yaml", "--data.frames",

@@ -96,6 +96,7 @@ def test_a_directory_lists_every_readable_extension_only(tmp_path):
     assert [p.suffix for p in list_recordings(tmp_path)] == list(READ_EXTENSIONS)
 
 
+@pytest.mark.slow  # CLI subprocesses (--durations: over 1.2 s)
 @pytest.mark.parametrize("ext", list(WRITE_EXTENSIONS))
 def test_encode_dir_takes_what_convert_wrote(tmp_path, ext):
     """The real commands: ``evgrasp convert`` to each writable extension, then ``evgrasp
@@ -113,6 +114,7 @@ def test_encode_dir_takes_what_convert_wrote(tmp_path, ext):
         np.testing.assert_array_equal(f["frames"][:], want[0])
 
 
+@pytest.mark.slow  # CLI subprocesses (--durations: over 1.2 s)
 def test_encode_dir_takes_every_extension_convert_writes_at_once(tmp_path):
     """One directory holding one ``evgrasp convert`` output per writable extension: ``evgrasp
     encode DIR`` encodes all of them, none skipped."""

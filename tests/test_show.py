@@ -45,6 +45,7 @@ def test_png_range_and_every(tmp_path, frames_file):
     np.testing.assert_array_equal(img[HEADER_PX + 20:, 347:, 1], frames[5, 1, 20:])
 
 
+@pytest.mark.slow  # CLI subprocesses (--durations: over 1.2 s)
 def test_labels_are_drawn(tmp_path, frames_file):
     path, _ = frames_file
     out = tmp_path / "png"
@@ -85,6 +86,7 @@ def test_video(tmp_path, frames_file):
     assert not list(tmp_path.glob(".v.mp4*"))
 
 
+@pytest.mark.slow  # CLI subprocesses (--durations: over 1.2 s)
 def test_bad_input(tmp_path, frames_file):
     path, _ = frames_file
     out = tmp_path / "png"

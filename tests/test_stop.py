@@ -99,6 +99,7 @@ def _dead_pid() -> int:
     return proc.pid
 
 
+@pytest.mark.slow  # CLI subprocesses (--durations: over 1.2 s)
 def test_temporaries_of_dead_processes_are_removed_by_the_next_writer(tmp_path):
     target = tmp_path / "out.h5"
     dead = tmp_path / f".out.h5.{_dead_pid()}.0.partial"

@@ -91,6 +91,7 @@ def test_events_deterministic_sorted_inside_sensor():
     assert not (len(other_seed) == len(ev) and np.array_equal(other_seed.t, ev.t))
 
 
+@pytest.mark.slow  # simulates seconds of events (--durations: over 1.2 s)
 def test_event_rate_like_a_real_davis346_while_moving():
     rates = [len(_recording(domain=d, seconds=0.2, class_id=c).events()) / 0.2
              for d in ("egrasp", "neuro") for c in (0, 2)]
@@ -210,6 +211,7 @@ def test_signal_inside_the_grasp_box_far_above_background():
         assert _box_contrast(_recording(seconds=0.2, class_id=class_id)) > 4.0
 
 
+@pytest.mark.slow  # simulates seconds of events (--durations: over 1.2 s)
 def test_dim_light_lowers_signal_to_noise():
     bright = [_box_contrast(_recording(seconds=0.2, class_id=c)) for c in (0, 2)]
     dim = [_box_contrast(_recording(light="dim", seconds=0.2, class_id=c)) for c in (0, 2)]
@@ -232,6 +234,7 @@ def _hot_pixel_count(rec: SynthRecording) -> int:
     return int(np.sum((rate > 100) & (windows >= 0.8 * n_win)))
 
 
+@pytest.mark.slow  # simulates seconds of events (--durations: over 1.2 s)
 def test_a_simple_statistic_separates_the_domains():
     egrasp = [_hot_pixel_count(_recording("egrasp", seconds=0.3, class_id=c)) for c in range(3)]
     neuro = [_hot_pixel_count(_recording("neuro", seconds=0.3, class_id=c)) for c in range(3)]

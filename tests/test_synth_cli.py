@@ -12,6 +12,8 @@ from evgrasp.io._aedat4_read import read_header
 from evgrasp.labels import read_labels_csv
 from evgrasp.synth import GENERATOR, SYNTH_VERSION, SynthOptions, plan
 
+pytestmark = pytest.mark.slow  # every test runs `evgrasp synth` (and encode) subprocesses
+
 TINY = ("--classes", "2", "--recordings-per-class", "1", "--seconds", "0.2", "--quiet")
 
 

@@ -14,6 +14,8 @@ from evgrasp.data.toy import write_toy_frames
 from evgrasp.hardware import cpu_info, cuda_info, resolve_training_precision
 from evgrasp.training import GraspModule
 
+pytestmark = pytest.mark.slow  # every test trains with Lightning (the CLI or `trained`)
+
 CONFIG = ROOT / "configs" / "egrasp.yaml"
 FAST = ["--model.input_size", "[32, 32]", "--data.batch_size", "8", "--data.num_workers", "0",
         "--trainer.max_epochs", "2", "--trainer.limit_train_batches", "3", "--quiet"]

@@ -12,6 +12,8 @@ from conftest import assert_clean_error, run_cli
 
 from evgrasp.framesfile import FramesWriter
 
+pytestmark = pytest.mark.slow  # every test uses `runs`: two real `evgrasp fit` runs
+
 SIZE = (64, 48)  # sensor (W, H)
 FAST = ["--model.input_size", "[32,32]", "--data.batch_size", "4", "--data.num_workers", "0",
         "--trainer.limit_train_batches", "3", "--trainer.limit_val_batches", "1",

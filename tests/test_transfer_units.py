@@ -101,6 +101,7 @@ def test_curve_thresholds():
         curve_thresholds(0.07)
 
 
+@pytest.mark.slow  # a real Lightning Trainer fit
 def test_curve_matches_logged_jaccard_and_frozen_optimizer(tmp_path):
     """Train and test in process: the curve at 0.25..0.40 equals the logged Jaccard accuracies
     (both use the best of 3 ground-truth boxes), and only the heads reach the optimiser."""

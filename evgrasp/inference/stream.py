@@ -9,7 +9,12 @@ nothing is dropped.
 
 Latency of a window = time its result is ready minus the time its end occurred: for a replay the
 wall-clock moment the window's end was replayed, for a live stream the moment the events that
-closed the window arrived.
+closed the window arrived. A window that only the end of the stream closes (its end lies after
+the last event, so no event closes it) ends when the stream ends: the moment the reader found no
+more events. A latency is therefore never negative.
+
+Every time is read from one clock, ``time.perf_counter`` unless a source is given another
+(``clock`` and ``sleep`` of :class:`RecordingSource`; tests drive a replay with a fake clock).
 """
 
 from __future__ import annotations
@@ -76,8 +81,13 @@ class RecordingSource:
     live = False
 
     def __init__(self, path: str | Path, real_time: bool = True, speed: float = 1.0,
-                 slice_us: int = 1000):
-        """``slice_us`` should divide the window and stride (see :func:`open_source`)."""
+                 slice_us: int = 1000, clock: Callable[[], float] = time.perf_counter,
+                 sleep: Callable[[float], None] = time.sleep):
+        """``slice_us`` should divide the window and stride (see :func:`open_source`).
+
+        ``clock`` (seconds, monotonic) and ``sleep`` pace a real-time replay; :func:`run_stream`
+        measures latencies and the run's wall time with the same ``clock``.
+        """
         from evgrasp.io import open_recording
 
         self.path = Path(path)
@@ -86,29 +96,30 @@ class RecordingSource:
         self.real_time, self.speed, self.slice_us = real_time, float(speed), int(slice_us)
         if self.speed <= 0:
             raise EvgraspError(f"speed must be positive, not {speed}")
-        self.clock: tuple[float, int] | None = None  # (wall time, event time) of the start
+        self.clock, self.sleep = clock, sleep
+        self.origin: tuple[float, int] | None = None  # (clock time, event time) of the start
 
     def wall_time(self, t_us: int) -> float | None:
-        """perf_counter() at which event time ``t_us`` is (or was) replayed (None when not
+        """``clock()`` at which event time ``t_us`` is (or was) replayed (None when not
         replaying in real time)."""
-        if self.clock is None or not self.real_time:
+        if self.origin is None or not self.real_time:
             return None
-        return self.clock[0] + (t_us - self.clock[1]) / 1e6 / self.speed
+        return self.origin[0] + (t_us - self.origin[1]) / 1e6 / self.speed
 
     def __iter__(self) -> Iterator[Events]:
         for chunk in self.rec.chunks():
             if len(chunk) == 0:
                 continue
-            if self.clock is None:
-                self.clock = (time.perf_counter(), int(chunk.t[0]))
-            slot = (chunk.t - self.clock[1]) // self.slice_us
+            if self.origin is None:
+                self.origin = (self.clock(), int(chunk.t[0]))
+            slot = (chunk.t - self.origin[1]) // self.slice_us
             cuts = np.flatnonzero(np.diff(slot)) + 1
             for i0, i1 in zip([0, *cuts.tolist()], [*cuts.tolist(), len(chunk)], strict=True):
                 piece = chunk[i0:i1]
                 if self.real_time:
-                    delay = self.wall_time(int(piece.t[0])) - time.perf_counter()
+                    delay = self.wall_time(int(piece.t[0])) - self.clock()
                     if delay > 0:
-                        time.sleep(delay)
+                        self.sleep(delay)
                 yield piece
 
 
@@ -207,16 +218,19 @@ def warm_up(predictor: Predictor, cfg, sensor_size: tuple[int, int]) -> None:
 
 def run_stream(predictor: Predictor, source, on_result: Callable[[dict], None],
                queue_size: int = 2, max_windows: int | None = None,
-               warm: bool = True) -> StreamStats:
+               warm: bool = True, clock: Callable[[], float] | None = None) -> StreamStats:
     """Classify every window of ``source`` as it completes; ``on_result(row)`` per window.
 
     ``row`` has t_start_us, t_end_us, class, prob, x_min..y_max (sensor pixels), latency_ms.
     Stops at the end of the source, after ``max_windows`` encoded windows, or on Ctrl-C.
     With ``warm`` it first runs :func:`warm_up`; for a live source, warm up before connecting
-    instead (a DV network stream should be read as soon as it is open).
+    instead (a DV network stream should be read as soon as it is open). Times (latencies,
+    ``wall_s``) are read from ``clock``, by default the source's ``clock`` (else
+    ``time.perf_counter``).
     """
     from evgrasp.encode import StreamEncoder
 
+    now = clock or getattr(source, "clock", None) or time.perf_counter
     predictor.check_sensor(source.sensor_size, getattr(source, "url", None) or str(source.path))
     enc = StreamEncoder(predictor.encoder_config(), source.sensor_size)
     q = DropOldestQueue(queue_size)
@@ -232,8 +246,12 @@ def run_stream(predictor: Predictor, source, on_result: Callable[[dict], None],
 
     def hand_over(frames: np.ndarray, t0: np.ndarray, t1: np.ndarray, arrived: float) -> bool:
         for k in range(len(frames)):
+            # when the window's end was replayed, but not after the events (or the end of the
+            # stream) that closed it arrived: a window that only the end of the stream closes
+            # has an end after the last event, which a replay never reaches
             ref = source.wall_time(int(t1[k]))
-            put((frames[k:k + 1], int(t0[k]), int(t1[k]), arrived if ref is None else ref))
+            ref = arrived if ref is None else min(ref, arrived)
+            put((frames[k:k + 1], int(t0[k]), int(t1[k]), ref))
             stats.windows += 1
             if stop.is_set() or (max_windows is not None and stats.windows >= max_windows):
                 return False
@@ -243,7 +261,7 @@ def run_stream(predictor: Predictor, source, on_result: Callable[[dict], None],
         try:
             going = True
             for events in source:
-                arrived = time.perf_counter()
+                arrived = now()
                 for frames, t0, t1 in enc.iter_push(events):
                     going = hand_over(frames, t0, t1, arrived)
                     if not going:
@@ -252,7 +270,7 @@ def run_stream(predictor: Predictor, source, on_result: Callable[[dict], None],
                     break
             if going and not stop.is_set():
                 for frames, t0, t1 in enc.iter_flush():
-                    if not hand_over(frames, t0, t1, time.perf_counter()):
+                    if not hand_over(frames, t0, t1, now()):
                         break
         except BaseException as exc:  # noqa: BLE001 - re-raised in the caller's thread
             failure.append(exc)
@@ -261,7 +279,7 @@ def run_stream(predictor: Predictor, source, on_result: Callable[[dict], None],
 
     if warm:
         warm_up(predictor, enc.cfg, source.sensor_size)
-    started = time.perf_counter()
+    started = now()
     thread = threading.Thread(target=reader, name="evgrasp-stream-reader", daemon=True)
     thread.start()
     try:
@@ -272,7 +290,7 @@ def run_stream(predictor: Predictor, source, on_result: Callable[[dict], None],
             frames, t0, t1, ref = item
             preds = predictor.predict_frames(frames, [t0], [t1], source.sensor_size)
             row = preds.rows()[0]
-            row["latency_ms"] = (time.perf_counter() - ref) * 1e3
+            row["latency_ms"] = (now() - ref) * 1e3
             stats.latencies_ms.append(row["latency_ms"])
             stats.predicted += 1
             on_result(row)
@@ -284,7 +302,7 @@ def run_stream(predictor: Predictor, source, on_result: Callable[[dict], None],
             source.stop.set()
         thread.join(timeout=5)
         stats.dropped = q.dropped
-        stats.wall_s = time.perf_counter() - started
+        stats.wall_s = now() - started
     if failure:
         raise failure[0]
     return stats
