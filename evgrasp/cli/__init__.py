@@ -147,6 +147,13 @@ def _stop_on_signals() -> None:
             signal.signal(sig, stop)
 
 
+def _quiet_teardown() -> None:
+    """After a stop, objects left half-built by the interrupted work (a Numba compilation cut
+    short, say) may fail in their finalisers at exit; their "Exception ignored in ... Traceback"
+    tells the user nothing (the outputs were cleaned up already), so it is not printed."""
+    sys.unraisablehook = lambda unraisable: None
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     _start_up()
@@ -169,10 +176,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Stopped as exc:
         import signal
 
+        _quiet_teardown()
         print(f"evgrasp: stopped by {signal.Signals(exc.signum).name} (every output is "
               "complete or absent)", file=sys.stderr)
         return 128 + exc.signum
     except KeyboardInterrupt:
+        _quiet_teardown()
         print("evgrasp: interrupted", file=sys.stderr)
         return 130
 
