@@ -72,8 +72,15 @@ def remove_stale_partials(path: Path) -> list[Path]:
 def _publish(tmp: Path, path: Path, force: bool) -> None:
     """Rename ``tmp`` to ``path``; without ``force`` never over a ``path`` that appeared while
     ``tmp`` was written (a hard link fails if the name exists; directories, and file systems
-    without hard links, check just before the rename)."""
+    without hard links, check just before the rename). With ``force`` a folder output replaces
+    the folder there (``os.replace`` cannot replace a non-empty one); a file never replaces a
+    folder."""
     if force:
+        if path.is_dir() and not path.is_symlink():
+            if not tmp.is_dir():
+                raise EvgraspError(f"{path}: is a folder (--force replaces a file there, not a "
+                                   "folder)")
+            _remove(path)
         os.replace(tmp, path)
         return
     exists = EvgraspError(f"{path}: already exists (made by another run while this one was "

@@ -7,7 +7,6 @@ the extension table costs nothing to the commands that only name it in their hel
 from __future__ import annotations
 
 import os
-import shutil
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -49,7 +48,6 @@ class FrameWriter:
     def __init__(self, path: str | os.PathLike, fps: float, force: bool = False):
         self.path = Path(path)
         self.fps = float(fps)
-        self.force = force
         self.count = 0
         self.is_video = is_video(self.path)
         self._atomic = atomic_output(self.path, force=force)
@@ -99,8 +97,6 @@ class FrameWriter:
                 if self.count == 0:
                     raise EvgraspError(f"{self.path}: {self.empty_video_error}")
                 os.replace(self._video_tmp, self._tmp)
-            if ok and self.force and self.path.is_dir() and not self.path.is_symlink():
-                shutil.rmtree(self.path)  # os.replace cannot replace a non-empty directory
         except BaseException:
             ok = False
             raise

@@ -11,12 +11,18 @@ import pytest
 from conftest import assert_clean_error, run_cli
 
 from evgrasp.encode import EncoderConfig, encode_events
-from evgrasp.encode.encode_file import RECORDING_EXTENSIONS, list_recordings
+from evgrasp.encode.encode_file import list_recordings
 from evgrasp.errors import FormatError
 from evgrasp.events import Events
 from evgrasp.io import detect_format, formats, open_recording, read_events, write_recording
-from evgrasp.io.detect import EXTENSIONS, FORMATS, format_for_output
-from evgrasp.io.formats import READ_EXTENSIONS, REGISTRY, WRITE_EXTENSIONS, get_format
+from evgrasp.io.detect import format_for_output
+from evgrasp.io.formats import (
+    FORMAT_NAMES,
+    READ_EXTENSIONS,
+    REGISTRY,
+    WRITE_EXTENSIONS,
+    get_format,
+)
 
 WRITABLE = [(f.name, ext) for f in REGISTRY if f.writable for ext in f.extensions]
 READABLE = [f for f in REGISTRY if f.readable]
@@ -30,7 +36,7 @@ def tiny_events(seed: int = 0, n: int = 3_000, t_first: int = 1_000_000) -> Even
 
 def test_the_registry_is_consistent():
     names = [f.name for f in REGISTRY]
-    assert len(set(names)) == len(names) and FORMATS == tuple(names)
+    assert len(set(names)) == len(names) and FORMAT_NAMES == tuple(names)
     assert all(get_format(n).name == n for n in names)
     extensions = [e for f in REGISTRY for e in f.extensions]
     assert len(set(extensions)) == len(extensions)  # an extension names one format
@@ -41,8 +47,7 @@ def test_the_registry_is_consistent():
         assert sys.modules[f.reader_class().__module__].MAGIC == f.magic, f.name
     # every file convert can write is one that encode DIR takes
     assert set(WRITE_EXTENSIONS) <= set(READ_EXTENSIONS)
-    assert RECORDING_EXTENSIONS == READ_EXTENSIONS and EXTENSIONS is WRITE_EXTENSIONS
-    assert ".aedat2" in RECORDING_EXTENSIONS  # the bug of issue #21: convert wrote, encode skipped
+    assert ".aedat2" in READ_EXTENSIONS  # the bug of issue #21: convert wrote, encode skipped
 
 
 @pytest.mark.parametrize("name,ext", WRITABLE)

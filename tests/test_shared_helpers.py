@@ -127,6 +127,19 @@ def test_frame_writer_videos_by_extension(tmp_path, ext):
     assert [p.name for p in tmp_path.iterdir()] == [out.name]
 
 
+def test_force_replaces_a_folder_only_with_a_folder(tmp_path):
+    """atomic_output's --force: a PNG folder replaces the folder there, but a video (a file)
+    never deletes a folder that happens to have its name; the folder stays as it was."""
+    out = tmp_path / "clip.mp4"
+    out.mkdir()
+    (out / "keep.txt").write_text("mine")
+    with pytest.raises(EvgraspError, match="clip.mp4: is a folder"), \
+            FrameWriter(out, fps=10, force=True) as writer:
+        writer.write(_image(10))
+    assert [p.name for p in out.iterdir()] == ["keep.txt"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["clip.mp4"]  # no temporary left
+
+
 def test_an_empty_video_is_refused_with_each_commands_message(tmp_path):
     from evgrasp.inference.render import FrameSink
 

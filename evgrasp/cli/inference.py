@@ -60,8 +60,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         subparsers, "stream", cmd_stream,
         help="classify a live DV stream or a replayed recording window by window",
         description=f"SOURCE is a recording ({formats}; replayed at its real speed) or "
-                    "tcp://HOST:PORT (a DV network stream). Windows the model cannot keep up with are dropped and "
-                    "counted; latency percentiles are printed at the end.")
+                    "tcp://HOST:PORT (a DV network stream). Windows the model cannot keep up "
+                    "with are dropped and counted; latency percentiles are printed at the end.")
     s.add_argument("source", metavar="SOURCE", help="recording path or tcp://HOST:PORT")
     add_paths(s, MODEL)
     s.add_argument("--as-fast-as-possible", action="store_true",

@@ -63,10 +63,8 @@ def _reporting(quiet: bool) -> Iterator[None]:
 def _progress(rec: Recording, chunk: int, quiet: bool) -> Iterator[Events]:
     if chunk < 1:
         raise EvgraspError(f"--chunk must be at least 1, not {chunk}")
-    if not wants_progress(quiet):
-        yield from rec.chunks(chunk)
-        return
-    with progress(desc=rec.path.name, unit="ev", unit_scale=True, leave=False) as bar:
+    with progress(desc=rec.path.name, unit="ev", unit_scale=True, leave=False,
+                  enabled=wants_progress(quiet)) as bar:
         for events in rec.chunks(chunk):
             bar.update(len(events))
             yield events

@@ -26,11 +26,6 @@ from evgrasp.labels import DEFAULT_TOLERANCE_US, GraspLabels, read_classes_txt, 
 from evgrasp.utils import atomic_output, prefetch, usable_cores
 from evgrasp.utils import progress as progress_bar
 
-#: extensions of the recordings taken from a directory INPUT: every readable format's (the
-#: registry's, so every file ``evgrasp convert`` writes)
-RECORDING_EXTENSIONS = READ_EXTENSIONS
-#: events per chunk read from a recording
-CHUNK_EVENTS = DEFAULT_CHUNK
 #: frames read back per block when a worker's result is appended
 COPY_BLOCK = 256
 
@@ -65,9 +60,9 @@ def list_recordings(directory: str | os.PathLike) -> list[Path]:
     """Every recording in ``directory`` (by extension), sorted by name."""
     directory = Path(directory)
     found = sorted(p for p in directory.iterdir()
-                   if p.is_file() and p.suffix.lower() in RECORDING_EXTENSIONS)
+                   if p.is_file() and p.suffix.lower() in READ_EXTENSIONS)
     if not found:
-        raise EvgraspError(f"{directory}: no recordings ({', '.join(RECORDING_EXTENSIONS)}) in "
+        raise EvgraspError(f"{directory}: no recordings ({', '.join(READ_EXTENSIONS)}) in "
                            "this directory")
     return found
 
@@ -126,7 +121,7 @@ def _open_sources(pairs: list[tuple[Path, Path | None]], classes: list[str]) -> 
 
 
 def encode_recording(path: str | os.PathLike, cfg: EncoderConfig,
-                     chunk_events: int = CHUNK_EVENTS,
+                     chunk_events: int = DEFAULT_CHUNK,
                      on_events: Callable[[int], None] | None = None
                      ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Frames of one recording, in batches: ``(frames, t_start_us, t_end_us)``, memory bounded.
@@ -203,7 +198,7 @@ def encode_file(input_path: str | os.PathLike, output_path: str | os.PathLike,
                 labels: str | os.PathLike | None | Literal["auto"] = "auto",
                 label_tolerance_us: int = DEFAULT_TOLERANCE_US, force: bool = False,
                 jobs: int | None = None, progress: bool = False,
-                chunk_events: int = CHUNK_EVENTS) -> EncodeSummary:
+                chunk_events: int = DEFAULT_CHUNK) -> EncodeSummary:
     """Encode a recording, or every recording of a directory, into one frames file.
 
     ``labels="auto"`` takes ``NAME.csv`` beside each recording when present; a path names the

@@ -6,12 +6,7 @@ import os
 from pathlib import Path
 
 from evgrasp.errors import FormatError
-from evgrasp.io.formats import FORMAT_NAMES, REGISTRY, WRITE_EXTENSIONS, output_choices
-
-#: (from :mod:`evgrasp.io.formats`, the registry) the format names
-FORMATS = FORMAT_NAMES
-#: output extension -> format written by :func:`evgrasp.io.write_recording`
-EXTENSIONS = WRITE_EXTENSIONS
+from evgrasp.io.formats import REGISTRY, WRITE_EXTENSIONS, output_choices
 
 
 def detect_format(path: str | os.PathLike) -> str:
@@ -46,6 +41,6 @@ def detect_format(path: str | os.PathLike) -> str:
 def format_for_output(path: str | os.PathLike) -> str:
     """The format that a file named ``path`` is written in (by its extension)."""
     suffix = Path(path).suffix.lower()
-    if suffix not in EXTENSIONS:
+    if suffix not in WRITE_EXTENSIONS:
         raise FormatError(path, f"unknown output extension {suffix!r} (use {output_choices()})")
-    return EXTENSIONS[suffix]
+    return WRITE_EXTENSIONS[suffix]
