@@ -71,6 +71,7 @@ def test_test_writes_json_and_validate_runs(trained):
     proc = run_cli("test", "--config", CONFIG, "--data.frames", frames, "--ckpt_path", ckpt,
                    "--data.num_workers", "0", "--metrics_json", out, "--quiet", cwd=work)
     assert proc.returncode == 0, proc.stderr
+    assert "callbacks used to create the checkpoint" not in proc.stderr  # dropped on purpose
     metrics = json.loads(out.read_text())
     keys = ["test/acc", "test/precision", "test/recall", "test/f1", "test/miou", "test/le",
             "test/jacc@0.25", "test/jacc@0.30", "test/jacc@0.35", "test/jacc@0.40", "test/loss"]

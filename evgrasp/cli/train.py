@@ -238,6 +238,8 @@ def run_lightning(argv: list[str]) -> int:
             warnings.filterwarnings("ignore", message=r"`isinstance\(treespec, LeafSpec\)`")
             warnings.filterwarnings("ignore", message=r"`\w+\.configure_optimizers` will be "
                                                       r"overridden by")
+            if argv[0] != "fit":  # test/validate drop the training callbacks on purpose
+                warnings.filterwarnings("ignore", message="Be aware that when using `ckpt_path`")
             cli_class([argv[0], *rest], quiet=bool(quiet))
     except ArgumentError as exc:
         raise EvgraspError(one_line(str(exc))) from None
