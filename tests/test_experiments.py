@@ -348,3 +348,24 @@ def test_a_cornell_fold_of_the_plan_runs_and_is_reported(tmp_path):
     report = write_report(plan, folder).read_text()
     assert "## Cornell, image-wise (5-fold cross-validation)" in report
     assert "| GR-ConvNet |" in report.split("## Cornell, image-wise")[1]
+
+
+@pytest.mark.parametrize(("jobs", "cores", "user", "threads"), [
+    (1, 2, None, None),     # one run: PyTorch's own default (every core)
+    (2, 2, None, "1"),
+    (2, 16, None, "8"),
+    (3, 2, None, "1"),      # never below one thread
+    (2, 8, "3", "3"),       # what the user set is kept
+])
+def test_parallel_jobs_share_the_cores_out(jobs, cores, user, threads):
+    from evgrasp.experiments.runner import THREAD_VARIABLES, job_environment
+
+    environ = {"PATH": "/bin"} | ({"OMP_NUM_THREADS": user} if user else {})
+    env = job_environment(jobs, cores=cores, environ=environ)
+    assert env["PATH"] == "/bin"
+    if threads is None:
+        assert env == environ
+    else:
+        assert env["OMP_NUM_THREADS"] == threads
+        assert all(env[name] == (threads if user is None else str(max(1, cores // jobs)))
+                   for name in THREAD_VARIABLES if name != "OMP_NUM_THREADS")

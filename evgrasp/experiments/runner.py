@@ -3,7 +3,8 @@
 The folder holds ``plan.json`` (what the steps are and the settings that made them), one folder
 per training run and the data. A step is done when its output is there; a fit step that was
 interrupted resumes from its ``last.ckpt``; ``jobs`` steps run at once as separate processes
-(each an ordinary ``evgrasp`` command, its output in ``<run>/<step>.log``). A step that fails
+(each an ordinary ``evgrasp`` command, its output in ``<run>/<step>.log``), sharing the cores
+out among them. A step that fails
 stops the experiment: the steps already running finish, the finished ones are kept, and the
 error names the step and its log. A folder made by another plan (another version, scale, seeds
 or experiment) is refused: results are never mixed.
@@ -90,6 +91,7 @@ def run_plan(plan: Plan, folder: Path, jobs: int = 1,
     todo = [s for s in plan.steps if s.id not in done]
     say(f"experiment {plan.experiment} ({plan.scale.name}): {len(done)} of {len(steps)} steps "
         f"done, {len(todo)} to run, {jobs} at a time, in {folder}")
+    env = job_environment(jobs)
     running: dict[str, tuple[subprocess.Popen, float, Path]] = {}
     seconds: dict[str, float] = {}
     failed: tuple[Step, int] | None = None
@@ -107,7 +109,7 @@ def run_plan(plan: Plan, folder: Path, jobs: int = 1,
                 with open(log, "a") as fh:
                     fh.write(f"$ {' '.join(argv)}\n")
                     fh.flush()
-                    proc = subprocess.Popen(argv, cwd=folder, stdout=fh,
+                    proc = subprocess.Popen(argv, cwd=folder, stdout=fh, env=env,
                                             stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
                 running[step.id] = (proc, time.monotonic(), log)
                 say(f"  start {step.id}")
@@ -151,6 +153,28 @@ def run_plan(plan: Plan, folder: Path, jobs: int = 1,
     return seconds
 
 
-def usable_jobs() -> int:
-    """A default for ``--jobs``: one run at a time (each uses every core through PyTorch)."""
-    return 1 if (os.cpu_count() or 1) < 8 else 2
+#: the thread-pool sizes a child process reads at start-up (PyTorch/OpenMP, MKL, Numba)
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")
+
+
+def usable_cores() -> int:
+    """The cores this process may run on (its affinity mask, not the machine's count)."""
+    try:
+        return len(os.sched_getaffinity(0)) or 1
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def job_environment(jobs: int, cores: int | None = None,
+                    environ: dict[str, str] | None = None) -> dict[str, str]:
+    """The environment of a step when ``jobs`` run at once: the cores shared out among them.
+
+    Every PyTorch process sizes its thread pool to all cores, so two runs side by side on two
+    cores would each run two threads and thrash; each job gets ``cores // jobs`` threads (at
+    least one). Thread counts the user set are kept."""
+    env = dict(os.environ if environ is None else environ)
+    if jobs > 1:
+        threads = str(max(1, (cores or usable_cores()) // jobs))
+        for name in THREAD_VARIABLES:
+            env.setdefault(name, threads)
+    return env
