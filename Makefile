@@ -5,8 +5,17 @@ VENV ?= .venv
 TORCH_SPEC ?= torch==2.13.0
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.evgrasp-installed
+# The baseline networks (timm) in an environment of their own: timm needs torchvision, and
+# torchvision's operators load only beside the torch build they were made for; there is no
+# torchvision for the CPU torch above on PyPI, so this pair (a CUDA build on x86_64, which runs
+# on the CPU too: ~5.5 GB) is installed beside it. Override for another platform, e.g.
+# BASELINES_TORCH_SPEC="torch==2.9.1 torchvision==0.24.1" on aarch64.
+BASELINES_VENV ?= .venv-baselines
+BASELINES_TORCH_SPEC ?= torch==2.14.1 torchvision==0.29.1
+BPY := $(BASELINES_VENV)/bin/python
+BSTAMP := $(BASELINES_VENV)/.evgrasp-installed
 
-.PHONY: setup demo demo-grasp test test-fast lint clean
+.PHONY: setup setup-baselines demo demo-grasp test test-fast test-baselines lint clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -17,6 +26,15 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
+$(BSTAMP): pyproject.toml
+	test -x $(BPY) || $(PYTHON) -m venv $(BASELINES_VENV)
+	$(BPY) -m pip install -q --upgrade pip
+	$(BPY) -c "import torchvision" 2>/dev/null || $(BPY) -m pip install -q $(BASELINES_TORCH_SPEC)
+	$(BPY) -m pip install -q -e ".[test,baselines]"
+	touch $(BSTAMP)
+
+setup-baselines: $(BSTAMP)
+
 demo: setup
 	$(PY) tools/demo.py
 
@@ -24,9 +42,14 @@ demo: setup
 demo-grasp: setup
 	$(PY) tools/demo_grasp.py
 
-test: setup
+test: setup setup-baselines
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/pytest -q
+	$(BASELINES_VENV)/bin/pytest -q tests/test_baselines.py
+
+# The baseline networks' tests alone, in their environment (timm + torchvision)
+test-baselines: setup-baselines
+	$(BASELINES_VENV)/bin/pytest -q tests/test_baselines.py
 
 # The suite without the tests marked slow (real training, long CLI runs): under 90 s on 2 cores
 test-fast: setup

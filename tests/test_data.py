@@ -146,6 +146,19 @@ def test_hdf5_is_opened_lazily_per_process(toy):
     assert sum(b["image"].shape[0] for b in loader) == len(ds)
 
 
+@pytest.mark.parametrize(("batch_size", "train_batches"), [(4, [4, 4]), (3, [3, 3, 3]),
+                                                           (2, [2, 2, 2, 2]), (9, [9]), (10, [9])])
+def test_a_lone_last_training_sample_is_dropped(tmp_path, batch_size, train_batches):
+    """9 frames: a last training batch of one (BatchNorm cannot train on it) is left out; other
+    remainders, a batch bigger than the set and the evaluation loaders keep every frame."""
+    path = tmp_path / "nine.h5"
+    write_toy_frames(path, n_frames=9, seed=2)
+    dm = GraspDataModule([str(path)], split="all", input_size=(16, 16), num_workers=0,
+                         batch_size=batch_size)
+    assert [b["image"].shape[0] for b in dm.train_dataloader()] == train_batches
+    assert sum(b["image"].shape[0] for b in dm.test_dataloader()) == 9
+
+
 def test_several_files_merge_classes(tmp_path):
     a, b = tmp_path / "a.h5", tmp_path / "b.h5"
     write_toy_frames(a, n_frames=6, classes=("cup", "pen"))

@@ -14,6 +14,7 @@ from evgrasp.models import (
     SpatialAttention,
     build_model,
 )
+from evgrasp.models.baselines import BASELINES
 from evgrasp.models.blocks import INCEPTION_1, INCEPTION_2
 
 
@@ -77,7 +78,7 @@ def test_spatial_attention_is_a_per_pixel_gate():
     assert torch.allclose(ratio, ratio[:, :1].expand_as(ratio), atol=1e-5)
 
 
-@pytest.mark.parametrize("name", sorted(MODELS))
+@pytest.mark.parametrize("name", sorted(set(MODELS) - set(BASELINES)))  # those: test_baselines
 def test_every_variant_builds_and_runs(name):
     model = build_model(name, num_classes=5, in_channels=3, input_size=(64, 48)).eval()
     logits, box = model(torch.rand(2, 3, 64, 48))

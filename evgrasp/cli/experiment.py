@@ -14,7 +14,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     p = add_command(
         subparsers, "experiment", run,
-        help="remake a table of the paper (ablation, loss-weights, single-task, repeats) or "
+        help="remake a table of the paper (ablation, loss-weights, single-task, baselines, "
+             "repeats) or "
              "compare the grasp networks (grasp-nets)",
         description="Expand NAME into a plan of ordinary `evgrasp` commands (synth, encode, "
                     "fit, fit --stage transfer, test under both protocols), write "
@@ -55,6 +56,10 @@ def run(args: argparse.Namespace) -> int:
     if args.print_plan:
         print("\n".join(plan.commands()))
         return 0
+    if args.name == "baselines" and not args.report_only:
+        from evgrasp.models.baselines import import_timm
+
+        import_timm()  # refused here, not at the first fit: this environment cannot build them
     folder = (args.out or Path("runs") / "experiments" / args.name).resolve()
     prepare_folder(plan, folder, force=args.force)
     seconds = None

@@ -176,9 +176,12 @@ class FramesLoaders(pl.LightningDataModule):
             if self._sampler is None or len(self._sampler) != len(ds):
                 self._sampler = SeededEpochSampler(len(ds), self.seed)
             sampler, shuffle = self._sampler, False
+        # a last training batch of one sample is dropped: BatchNorm cannot train on one value
+        # per channel (a 1 x 1 feature map at a stride-32 backbone's end)
+        lone = shuffle and len(ds) > self.batch_size and len(ds) % self.batch_size == 1
         return DataLoader(ds, batch_size=self.batch_size, shuffle=shuffle, sampler=sampler,
                           num_workers=self.num_workers, persistent_workers=self.num_workers > 0,
-                          drop_last=False)
+                          drop_last=lone)
 
     def set_epoch(self, epoch: int) -> None:
         """Tell the augmenting train sampler the epoch (see :class:`SeededEpochSampler`)."""

@@ -1,6 +1,7 @@
 """The published figures of seed 004 (CSA-AIncepNet), set beside ours in the experiment
 reports: Table III (ablation), Tables V and VI (loss weights, accuracy and mean IoU), Table VII
-(single-task models; parameters in millions). Values as printed in the paper."""
+(single-task models; parameters in millions), Tables VIII and IX (the baselines). Values as
+printed in the paper."""
 
 TABLE_III = {'egrasp': {'m1': {'acc': 0.9947,
                    'precision': 0.995,
@@ -163,3 +164,33 @@ GRASP_NETS = {
     "odgnet": {"cornell_iw": 0.984, "cornell_ow": 0.978},
     "aagdn": {"cornell_iw": 0.993, "cornell_ow": 0.988},
 }
+
+#: Tables VIII (E-Grasp) and IX (Neuro-Grasp with transfer learning): the four baselines and
+#: CSA-AIncepNet (``m1``); ``jacc`` are the Jaccard accuracies at IoU 0.25/0.30/0.35/0.40, and
+#: ``params_m`` Table IX's parameter counts. Table IX prints DarkNet's mean IoU and Jaccard@0.25
+#: as "0.0.3279" and "0.0.3871": read as 0.3279 and 0.3871 (its LE, 0.6721, is 1 - 0.3279)
+_BASELINE_COLS = ("acc", "precision", "recall", "f1", "miou", "le", "jacc@0.25", "jacc@0.30",
+                  "jacc@0.35", "jacc@0.40")
+
+
+def _rows(values: dict[str, tuple]) -> dict[str, dict[str, float]]:
+    return {m: dict(zip(_BASELINE_COLS, v, strict=True)) for m, v in values.items()}
+
+
+TABLE_VIII = _rows({
+    "convnext": (0.8824, 0.9093, 0.8824, 0.8882, 0.724, 0.276, 0.9761, 0.9676, 0.9552, 0.9396),
+    "darknet": (0.9813, 0.983, 0.9813, 0.9816, 0.8273, 0.1727, 0.9951, 0.9937, 0.9909, 0.9868),
+    "densenet": (0.9376, 0.9406, 0.9376, 0.9384, 0.635, 0.365, 0.9552, 0.9313, 0.9058, 0.8673),
+    "vgg16": (0.9813, 0.9822, 0.9813, 0.9814, 0.8263, 0.1737, 0.9973, 0.9956, 0.9929, 0.9893),
+    "m1": (0.9947, 0.995, 0.9948, 0.9947, 0.937, 0.0629, 0.9996, 0.9991, 0.9988, 0.9978),
+})
+TABLE_IX = _rows({
+    "convnext": (0.8911, 0.8912, 0.8910, 0.8912, 0.3688, 0.6312, 0.3959, 0.3688, 0.3138, 0.2891),
+    "darknet": (0.9559, 0.956, 0.9598, 0.9559, 0.3279, 0.6721, 0.3871, 0.3408, 0.3144, 0.2867),
+    "densenet": (0.9142, 0.9141, 0.9138, 0.9141, 0.2978, 0.7022, 0.3401, 0.2933, 0.2584, 0.2304),
+    "vgg16": (0.9736, 0.9735, 0.9732, 0.9736, 0.4298, 0.5702, 0.412, 0.3588, 0.3105, 0.2944),
+    "m1": (0.9858, 0.9855, 0.9857, 0.9855, 0.4897, 0.5103, 0.5644, 0.4956, 0.4123, 0.3705),
+})
+for _model, _m in {"convnext": 14.2, "darknet": 16.4, "densenet": 15.9, "vgg16": 13.5,
+                   "m1": 15.7}.items():
+    TABLE_IX[_model]["params_m"] = _m

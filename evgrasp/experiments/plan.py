@@ -280,6 +280,19 @@ def single_task(scale: Scale, seeds: tuple[int, ...]) -> list[Step]:
     return _settings_runs(SINGLE_TASK_MODELS, scale, seeds)
 
 
+#: Tables VIII/IX's rows: the four baselines (evgrasp/models/baselines.py) and CSA-AIncepNet
+BASELINE_MODELS = ("convnext", "darknet", "densenet", "vgg16", "m1")
+
+
+def baselines(scale: Scale, seeds: tuple[int, ...]) -> list[Step]:
+    """Tables VIII and IX: ConvNeXt, DarkNet, DenseNet, VGG16 (timm backbones with
+    CSA-AIncepNet's heads) and CSA-AIncepNet itself, on E-Grasp (Table VIII) and on
+    Neuro-Grasp after transfer from each one's E-Grasp run (Table IX). The runs need timm:
+    run the experiment from the environment of ``make setup-baselines``."""
+    settings = (ABLATION_SETTINGS[0], ABLATION_SETTINGS[2])
+    return _settings_runs(BASELINE_MODELS, scale, seeds, settings)
+
+
 def repeats(scale: Scale, seeds: tuple[int, ...]) -> list[Step]:
     """Fig. 5: CSA-AIncepNet trained on E-Grasp once per seed (the curves' spread)."""
     return _settings_runs(("m1",), scale, seeds, settings=(ABLATION_SETTINGS[0],))
@@ -396,6 +409,7 @@ EXPERIMENTS = {
     "ablation": (ablation, ("egrasp", "neuro"), 1),
     "loss-weights": (loss_weights, ("egrasp", "neuro"), 1),
     "single-task": (single_task, ("egrasp", "neuro"), 1),
+    "baselines": (baselines, ("egrasp", "neuro"), 1),
     "repeats": (repeats, ("egrasp",), 30),
     "grasp-nets": (grasp_nets, ("egrasp",), 1),
 }

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from evgrasp.experiments import paper
-from evgrasp.experiments.plan import PROTOCOLS, Plan
+from evgrasp.experiments.plan import BASELINE_MODELS, PROTOCOLS, Plan
 from evgrasp.utils import atomic_output
 
 #: the metric columns of results.csv first (any other test metric follows)
@@ -197,6 +197,34 @@ def table_vii(rows: list[dict[str, Any]], protocol: str) -> list[str]:
     return lines
 
 
+def table_baselines(rows: list[dict[str, Any]], protocol: str, setting: str,
+                    reference: dict) -> list[str]:
+    """Tables VIII / IX: Model | Accuracy | Precision | Recall | F1 | Mean IoU | LE | Jaccard
+    at 25-40 % | Parameters, for the runs of ``setting``."""
+
+    cols = ("acc", "precision", "recall", "f1", "miou", "le", "jacc@0.25", "jacc@0.30",
+            "jacc@0.35", "jacc@0.40")
+    lines = ["| Model | Accuracy | Precision | Recall | F1-Score | Mean IoU | LE | Jaccard 25% | "
+             "30% | 35% | 40% | Parameters |", "|---|" + "---|" * (len(cols) + 1)]
+    by = group([r for r in rows if r.get("protocol") == protocol
+                and r.get("setting") == setting], ("model",))
+    for model in BASELINE_MODELS:
+        mine = by.get((model,))
+        if not mine:
+            continue
+        ref = reference.get(model, {})
+        cells = [cell(stats_of(mine, f"test/{c}")) + _paper(ref.get(c)) for c in cols]
+        params = mine[0].get("parameters")
+        p = f"{params / 1e6:.2f} M" if params else "–"
+        p += f" ({ref['params_m']} M)" if "params_m" in ref else ""
+        lines.append(f"| {BASELINE_NAMES.get(model, model)} | " + " | ".join(cells)
+                     + f" | {p} |")
+    return lines
+
+
+BASELINE_NAMES = {"convnext": "ConvNeXt", "darknet": "DarkNet", "densenet": "DenseNet",
+                  "vgg16": "VGG16", "m1": "CSA-AIncepNet (Proposed)"}
+
 GRASP_KEYS = ("test/grasp_acc@0.25", "test/grasp_acc@0.30", "test/grasp_acc@0.35",
               "test/grasp_acc@0.40")
 
@@ -317,6 +345,15 @@ def write_report(plan: Plan, folder: Path, seconds: dict[str, float] | None = No
                                       and r["setting"] == "egrasp"], ("model", "loss"),
                                      "test/miou")
                 lines += [f"{_name(model)} on E-Grasp:", "", *notes, ""] if notes else []
+        elif plan.experiment == "baselines":
+            lines += ["Table VIII (E-Grasp).", "",
+                      *table_baselines(rows, protocol, "egrasp", paper.TABLE_VIII), "",
+                      "Table IX (Neuro-Grasp with transfer learning).", "",
+                      *table_baselines(rows, protocol, "neuro_transfer", paper.TABLE_IX), ""]
+            for setting in ("egrasp", "neuro_transfer"):
+                notes = spread_notes([r for r in mine if r["setting"] == setting], ("model",),
+                                     "test/acc")
+                lines += [f"{SETTING_TITLES[setting]}:", "", *notes, ""] if notes else []
         elif plan.experiment == "single-task":
             lines += ["Table VII.", "", *table_vii(rows, protocol), ""]
         elif plan.experiment == "grasp-nets":

@@ -60,8 +60,11 @@ class GraspNet(nn.Module):
         self.input_size = (int(input_size[0]), int(input_size[1]))
         self.tasks = tuple(t for t in TASKS if t in tasks)
         self.backbone = backbone
+        training = backbone.training  # probed in eval mode: BatchNorm's statistics untouched,
+        backbone.eval()               # and a 1 x 1 last feature map is fine with one sample
         with torch.no_grad():
             features = backbone(torch.zeros(1, self.in_channels, *self.input_size)).shape[1]
+        backbone.train(training)
         self.num_features = int(features)
         self.cls_head = classification_head(features, num_classes) if "cls" in self.tasks else None
         self.box_head = box_head(features) if "box" in self.tasks else None

@@ -1,4 +1,7 @@
-"""Model registry: a config names a model, :func:`build_model` builds it."""
+"""Model registry: a config names a model, :func:`build_model` builds it.
+
+The baselines (``convnext``, ``darknet``, ``densenet``, ``vgg16``) need timm; without it their
+names stay registered and building one is a one-line error saying how to install it."""
 
 from __future__ import annotations
 
@@ -6,6 +9,7 @@ from collections.abc import Callable, Sequence
 
 from evgrasp.errors import EvgraspError
 from evgrasp.models import variants
+from evgrasp.models.baselines import BASELINES, baseline
 from evgrasp.models.csa_aincepnet import GraspNet
 
 #: registry name -> factory ``(num_classes, in_channels, input_size) -> GraspNet``
@@ -18,6 +22,7 @@ MODELS: dict[str, Callable[..., GraspNet]] = {
     "m5": variants.m5,
     "csa_aincepnet_cls": variants.single_task("cls"),
     "csa_aincepnet_box": variants.single_task("box"),
+    **{name: baseline(name) for name in BASELINES},
 }
 
 
