@@ -369,3 +369,28 @@ def test_parallel_jobs_share_the_cores_out(jobs, cores, user, threads):
         assert env["OMP_NUM_THREADS"] == threads
         assert all(env[name] == (threads if user is None else str(max(1, cores // jobs)))
                    for name in THREAD_VARIABLES if name != "OMP_NUM_THREADS")
+
+
+def test_grasp_nets_tables_with_latency_and_the_angle_grid():
+    rows = [{"model": "tdmagnet", "seed": 0, "parameters": 5, "test/grasp_acc@0.25": 0.6,
+             "test/grasp_acc@0.30": 0.5, "test/grasp_acc@0.35": 0.4, "test/grasp_acc@0.40": 0.3,
+             **{f"test/grasp_acc@0.25/{a}deg": a / 100 for a in (10, 15, 20, 25)}}]
+    lines = rep.table_grasp_nets(rows, latency={"tdmagnet": {"median_ms": 104.4, "input": 224}})
+    assert lines[0].endswith("| acc@0.40 | CPU ms, batch 1 (input) | paper: Cornell IW @0.25 |")
+    assert lines[1].count("---") == 8
+    assert lines[2] == ("| TDMAG-Net | 5 | 0.6000 | 0.5000 | 0.4000 | 0.3000 | 104 (224 x 224) | "
+                        "0.989 |")
+    assert rep.table_grasp_angles(rows)[2] == ("| TDMAG-Net | 0.1000 | 0.1500 | 0.2000 | "
+                                               "0.2500 | 0.6000 |")
+
+
+def test_latency_is_measured_once_per_folder(tmp_path):
+    from evgrasp.experiments.latency import cached_latencies
+
+    first = cached_latencies(tmp_path, ["ggcnn"])
+    entry = first["ggcnn"]
+    assert entry["input"] == 300 and 0 < entry["median_ms"] <= entry["p90_ms"]
+    assert "AVX" in entry["machine"] or "cores" in entry["machine"]
+    stamp = (tmp_path / "latency.json").stat().st_mtime_ns
+    assert cached_latencies(tmp_path, ["ggcnn"]) == first  # read back, not measured again
+    assert (tmp_path / "latency.json").stat().st_mtime_ns == stamp

@@ -53,17 +53,23 @@ def recipe(target: str) -> list[str]:
     return out
 
 
-def pytest_args(target: str) -> list[str]:
-    """Arguments of the one ``$(VENV)/bin/pytest`` command of ``target``'s recipe."""
-    runs = [shlex.split(line) for line in recipe(target) if line.split(" ")[0].endswith("/pytest")]
+def pytest_args(target: str, venv: str = "$(VENV)") -> list[str]:
+    """Arguments of the one ``VENV/bin/pytest`` command of ``target``'s recipe."""
+    runs = [shlex.split(line) for line in recipe(target)
+            if line.split(" ")[0] == f"{venv}/bin/pytest"]
     assert len(runs) == 1, recipe(target)
-    assert runs[0][0] == "$(VENV)/bin/pytest", runs[0]
     return runs[0][1:]
 
 
 def test_the_makefile_tiers():
     assert recipe("test-fast")[0] == recipe("test")[0] == "$(VENV)/bin/ruff check ."
     assert pytest_args("test") == ["-q"]  # `make test` is the whole suite, no selection
+    # ... and the baselines' file again where timm imports (in .venv its tests skip)
+    assert pytest_args("test", "$(BASELINES_VENV)") == ["-q", "tests/test_baselines.py"]
+    assert re.search(r"^test:\s*setup\s+setup-baselines\s*$", (ROOT / "Makefile").read_text(),
+                     re.M)
+    pytests = [line.split(" ")[0] for line in recipe("test") if line.split(" ")[0].endswith("/pytest")]
+    assert pytests == ["$(VENV)/bin/pytest", "$(BASELINES_VENV)/bin/pytest"]
     assert pytest_args("test-fast") == ["-q", "-m", "not slow"]
     assert '$(VENV)/bin/pytest -q -m "not slow"' in recipe("test-fast")
     assert re.search(r"^test-fast:\s*setup\s*$", (ROOT / "Makefile").read_text(), re.M)

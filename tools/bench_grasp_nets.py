@@ -19,12 +19,11 @@ import contextlib
 import copy
 import io
 import logging
-import time
 import warnings
 
-import numpy as np
 import torch
 
+from evgrasp.experiments.latency import timed
 from evgrasp.hardware import machine_line
 from evgrasp.models.grasp import (
     MAP_KEYS,
@@ -35,18 +34,6 @@ from evgrasp.models.grasp import (
     model_stride,
 )
 from evgrasp.utils import usable_cores
-
-
-def timed(fn, repeat: int) -> tuple[float, float]:
-    """Median and 90th percentile (ms) of wall time of ``fn()`` after 3 warm-up calls."""
-    for _ in range(3):
-        fn()
-    times = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        times.append((time.perf_counter() - t) * 1e3)
-    return float(np.median(times)), float(np.percentile(times, 90))
 
 
 def macs(net: torch.nn.Module, x: torch.Tensor) -> float:

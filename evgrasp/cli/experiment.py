@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from pathlib import Path
 
 from evgrasp.cli.args import add_command, add_quiet
@@ -62,11 +63,13 @@ def run(args: argparse.Namespace) -> int:
         import_timm()  # refused here, not at the first fit: this environment cannot build them
     folder = (args.out or Path("runs") / "experiments" / args.name).resolve()
     prepare_folder(plan, folder, force=args.force)
-    seconds = None
+    seconds, wall = None, None
     if not args.report_only:
         say = (lambda line: None) if args.quiet else None
+        t0 = time.monotonic()
         seconds = run_plan(plan, folder, jobs=args.jobs, say=say)
-    report = write_report(plan, folder, seconds)
+        wall = time.monotonic() - t0
+    report = write_report(plan, folder, seconds, wall=wall, jobs=args.jobs)
     if not args.quiet:
         print(f"report: {report}", file=sys.stderr)
     return 0

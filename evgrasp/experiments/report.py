@@ -237,21 +237,42 @@ GRASP_NET_NAMES = {"grconvnet": "GR-ConvNet", "tdmagnet": "TDMAG-Net", "lgarnet2
                    "odgnet": "ODGNet", "aagdn": "AAGDN"}
 
 
-def table_grasp_nets(rows: list[dict[str, Any]], protocol: str = "recording") -> list[str]:
+def table_grasp_nets(rows: list[dict[str, Any]], protocol: str = "recording",
+                     latency: dict[str, dict[str, Any]] | None = None) -> list[str]:
     """Model | Parameters | rectangle-metric accuracy at IoU 0.25-0.40 (angle 30 degrees) |
-    the paper's Cornell figure (image-wise, or object-wise for ``protocol`` ``object``). A
+    [CPU latency at the paper's input, from :func:`~evgrasp.experiments.latency.cached_latencies`]
+    | the paper's Cornell figure (image-wise, or object-wise for ``protocol`` ``object``). A
     cell is the mean (± std) over the rows of a model: seeds, and folds on Cornell."""
     key, label = PAPER_CORNELL[protocol]
-    lines = ["| Model | Parameters | acc@0.25 | acc@0.30 | acc@0.35 | acc@0.40 | paper: "
-             f"{label} @0.25 |", "|---|---|---|---|---|---|---|"]
+    ms = " CPU ms, batch 1 (input) |" if latency is not None else ""
+    lines = ["| Model | Parameters | acc@0.25 | acc@0.30 | acc@0.35 | acc@0.40 |" + ms
+             + f" paper: {label} @0.25 |", "|---|---|---|---|---|---|" + "---|" * (2 if ms else 1)]
     for (model,), mine in group(rows, ("model",)).items():
         ref = paper.GRASP_NETS.get(model, {})
         params = mine[0].get("parameters")
         cells = [cell(stats_of(mine, k)) for k in GRASP_KEYS]
+        if latency is not None:
+            t = latency.get(model)
+            cells.append(f"{t['median_ms']:.0f} ({t['input']} x {t['input']})" if t else "–")
         published = f"{ref[key]:.3f}" if key in ref else "–"
         name = GRASP_NET_NAMES.get(model, model)
         lines.append(f"| {name} | {params:,} | " if params else f"| {name} | – | ")
         lines[-1] += " | ".join(cells) + f" | {published} |"
+    return lines
+
+
+ANGLES = (10, 15, 20, 25, 30)
+
+
+def table_grasp_angles(rows: list[dict[str, Any]], iou: str = "0.25") -> list[str]:
+    """Model | rectangle-metric accuracy at IoU ``iou`` with the angle limit 10-30 degrees (the
+    papers' stricter tables)."""
+    keys = [f"test/grasp_acc@{iou}" + ("" if a == 30 else f"/{a}deg") for a in ANGLES]
+    lines = ["| Model | " + " | ".join(f"{a} deg" for a in ANGLES) + " |",
+             "|---|" + "---|" * len(ANGLES)]
+    for (model,), mine in group(rows, ("model",)).items():
+        lines.append(f"| {GRASP_NET_NAMES.get(model, model)} | "
+                     + " | ".join(cell(stats_of(mine, k)) for k in keys) + " |")
     return lines
 
 
@@ -293,9 +314,11 @@ def cornell_sections(plan: Plan, rows: list[dict[str, Any]]) -> list[str]:
     return lines
 
 
-def write_report(plan: Plan, folder: Path, seconds: dict[str, float] | None = None) -> Path:
+def write_report(plan: Plan, folder: Path, seconds: dict[str, float] | None = None,
+                 wall: float | None = None, jobs: int = 1) -> Path:
     """``results.csv``, ``report.md`` (and the repeats' ``curves.png``) from the finished
-    tests in ``folder``."""
+    tests in ``folder``; ``seconds`` per step run this time, ``wall`` their wall time with
+    ``jobs`` at once."""
     from evgrasp.hardware import machine_line
 
     rows = collect(plan, folder)
@@ -322,8 +345,10 @@ def write_report(plan: Plan, folder: Path, seconds: dict[str, float] | None = No
                       "Our figures first, the paper's in brackets (seed 004, on the real "
                       "datasets at 224 x 224, 100 epochs: compare orderings, not values).")
     if seconds:
-        lines += [f"Wall time of the steps run this time: {sum(seconds.values()) / 60:.1f} min.",
-                  ""]
+        took = f"{len(seconds)} steps run this time took {sum(seconds.values()) / 60:.1f} min"
+        if wall is not None:
+            took += f" of step time in {wall / 60:.1f} min wall, {jobs} at a time"
+        lines += [took + ".", ""]
     protocols = ("recording",) if plan.experiment == "grasp-nets" else PROTOCOLS
     for protocol in protocols:
         lines += [f"## {PROTOCOL_TITLES[protocol]}", ""]
@@ -357,10 +382,19 @@ def write_report(plan: Plan, folder: Path, seconds: dict[str, float] | None = No
         elif plan.experiment == "single-task":
             lines += ["Table VII.", "", *table_vii(rows, protocol), ""]
         elif plan.experiment == "grasp-nets":
+            from evgrasp.experiments.latency import cached_latencies
+
+            latency = cached_latencies(folder, dict.fromkeys(r["model"] for r in mine)) \
+                if mine else {}
             lines += ["Oriented grasps on the synthetic E-Grasp event frames (each network with "
-                      "its own config), rectangle metric at 30 degrees.", "",
-                      *table_grasp_nets(mine), "", *spread_notes(mine, ("model",),
-                                                                "test/grasp_acc@0.25"), ""]
+                      "its own config), rectangle metric at 30 degrees; CPU latency: one frame "
+                      "of 3 channels at the network's paper's input size, PyTorch eager fp32, "
+                      "median (latency.json, measured once per folder on the machine it names; "
+                      "tools/bench_grasp_nets.py compares runtimes).", "",
+                      *table_grasp_nets(mine, latency=latency), "",
+                      *spread_notes(mine, ("model",), "test/grasp_acc@0.25"), "",
+                      "The same runs at IoU 0.25 with the angle limit 10-30 degrees:", "",
+                      *table_grasp_angles(mine), ""]
             lines += cornell_sections(plan, rows)
         elif plan.experiment == "repeats":
             lines += ["Fig. 5's runs: CSA-AIncepNet on E-Grasp, one per seed.", "",

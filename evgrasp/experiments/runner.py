@@ -24,7 +24,7 @@ from pathlib import Path
 
 from evgrasp.errors import EvgraspError
 from evgrasp.experiments.plan import Plan, Step, resolve_arg
-from evgrasp.utils import atomic_output
+from evgrasp.utils import atomic_output, usable_cores
 
 EVGRASP = str(Path(sys.executable).with_name("evgrasp"))
 
@@ -155,14 +155,6 @@ def run_plan(plan: Plan, folder: Path, jobs: int = 1,
 
 #: the thread-pool sizes a child process reads at start-up (PyTorch/OpenMP, MKL, Numba)
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")
-
-
-def usable_cores() -> int:
-    """The cores this process may run on (its affinity mask, not the machine's count)."""
-    try:
-        return len(os.sched_getaffinity(0)) or 1
-    except (AttributeError, OSError):
-        return os.cpu_count() or 1
 
 
 def job_environment(jobs: int, cores: int | None = None,
