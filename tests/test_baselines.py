@@ -57,12 +57,15 @@ def test_without_timm_the_experiment_is_refused_before_it_starts(tmp_path):
 @needs_timm
 @pytest.mark.parametrize("name", NAMES)
 @pytest.mark.parametrize(("size", "channels"), [((64, 64), 3), ((224, 224), 3), ((64, 48), 1)])
-def test_each_baseline_builds_and_runs(name, size, channels):
-    model = build_model(name, 5, channels, size).eval()
-    with torch.no_grad():
-        logits, box = model(torch.rand(2, channels, *size))
+def test_each_baseline_builds_and_runs_forward_and_backward(name, size, channels):
+    model = build_model(name, 5, channels, size)
+    logits, box = model(torch.rand(2, channels, *size))
     assert logits.shape == (2, 5) and box.shape == (2, 4)
     assert torch.isfinite(logits).all() and torch.isfinite(box).all()
+    (logits.square().mean() + box.square().mean()).backward()
+    grads = [p.grad for p in model.backbone.parameters()]
+    assert all(g is not None and torch.isfinite(g).all() for g in grads)
+    assert any(g.abs().sum() > 0 for g in grads)
 
 
 @needs_timm

@@ -78,11 +78,15 @@ def test_spatial_attention_is_a_per_pixel_gate():
     assert torch.allclose(ratio, ratio[:, :1].expand_as(ratio), atol=1e-5)
 
 
+@pytest.mark.parametrize("size", [(64, 48), (64, 64), (224, 224)])
 @pytest.mark.parametrize("name", sorted(set(MODELS) - set(BASELINES)))  # those: test_baselines
-def test_every_variant_builds_and_runs(name):
-    model = build_model(name, num_classes=5, in_channels=3, input_size=(64, 48)).eval()
-    logits, box = model(torch.rand(2, 3, 64, 48))
+def test_every_variant_builds_and_runs(name, size):
+    model = build_model(name, num_classes=5, in_channels=3, input_size=size)
+    logits, box = model(torch.rand(2, 3, *size))
     assert logits.shape == (2, 5) and box.shape == (2, 4)
+    # backward: every parameter of the heads that exist, and the backbone, get a finite gradient
+    (torch.nan_to_num(logits).square().mean() + torch.nan_to_num(box).square().mean()).backward()
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in model.parameters())
     if name == "csa_aincepnet_cls":
         assert model.tasks == ("cls",) and torch.isnan(box).all() and not torch.isnan(logits).any()
     elif name == "csa_aincepnet_box":
