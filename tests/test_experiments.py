@@ -394,3 +394,20 @@ def test_latency_is_measured_once_per_folder(tmp_path):
     stamp = (tmp_path / "latency.json").stat().st_mtime_ns
     assert cached_latencies(tmp_path, ["ggcnn"]) == first  # read back, not measured again
     assert (tmp_path / "latency.json").stat().st_mtime_ns == stamp
+
+
+def test_per_threshold_iou_curves_and_their_plot(tmp_path):
+    rows = [{"model": m, "setting": "egrasp", "protocol": p, "seed": seed,
+             **{f"test/jacc@{t}": base - float(t) + seed / 100
+                for t in ("0.25", "0.30", "0.35", "0.40")}}
+            for m, base in (("m1", 1.0), ("m5", 0.8)) for p in ("image", "recording")
+            for seed in (0, 2)]
+    rows.append({"model": "m2", "setting": "egrasp", "protocol": "image", "test/acc": 0.5})
+    curves = rep.iou_curves(rows)
+    assert set(curves) == {("egrasp", "image"), ("egrasp", "recording")}
+    assert set(curves["egrasp", "image"]) == {"M-1", "M-5"}  # no Jaccard metrics: no curve
+    assert curves["egrasp", "image"]["M-1"] == pytest.approx([0.76, 0.71, 0.66, 0.61])
+    png = rep.plot_iou_thresholds(rows, tmp_path)
+    assert png == tmp_path / "iou_thresholds.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert rep.plot_iou_thresholds([{"model": "m1", "test/acc": 1.0}], tmp_path / "x") is None

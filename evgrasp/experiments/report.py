@@ -316,7 +316,8 @@ def cornell_sections(plan: Plan, rows: list[dict[str, Any]]) -> list[str]:
 
 def write_report(plan: Plan, folder: Path, seconds: dict[str, float] | None = None,
                  wall: float | None = None, jobs: int = 1) -> Path:
-    """``results.csv``, ``report.md`` (and the repeats' ``curves.png``) from the finished
+    """``results.csv``, ``report.md``, ``iou_thresholds.png`` (and the repeats' ``curves.png``)
+    from the finished
     tests in ``folder``; ``seconds`` per step run this time, ``wall`` their wall time with
     ``jobs`` at once."""
     from evgrasp.hardware import machine_line
@@ -409,6 +410,10 @@ def write_report(plan: Plan, folder: Path, seconds: dict[str, float] | None = No
         png = plot_repeats(plan, folder)
         if png is not None:
             lines += [f"![best, worst and mean curves]({png.name})", ""]
+    png = plot_iou_thresholds(rows, folder) if plan.experiment != "grasp-nets" else None
+    if png is not None:
+        lines += ["Box accuracy per IoU threshold (the Jaccard columns), per setting and "
+                  "protocol:", "", f"![accuracy per IoU threshold]({png.name})", ""]
     lines += ["Every run's command line is in plan.json and its output in the run's *.log; "
               "every test metric of every run is in results.csv.", ""]
     path = folder / "report.md"
@@ -459,6 +464,59 @@ def plot_repeats(plan: Plan, folder: Path) -> Path | None:
         ax.set_title(key)
         ax.legend()
     path = folder / "curves.png"
+    with atomic_output(path, force=True) as tmp:
+        fig.savefig(tmp, format="png", dpi=100, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
+IOU_THRESHOLDS = (0.25, 0.30, 0.35, 0.40)
+
+
+def iou_curves(rows: list[dict[str, Any]]) -> dict[tuple[str, str], dict[str, list[float]]]:
+    """Per (setting, protocol), per model (and loss weights), the mean Jaccard accuracy at each
+    of :data:`IOU_THRESHOLDS`; rows without those metrics are left out."""
+    keys = [f"test/jacc@{t:.2f}" for t in IOU_THRESHOLDS]
+    out: dict[tuple[str, str], dict[str, list[float]]] = {}
+    for (setting, protocol, model, loss), mine in group(rows, ("setting", "protocol", "model",
+                                                               "loss")).items():
+        means = [stats_of(mine, k).get("mean") for k in keys]
+        if any(m is None for m in means):
+            continue
+        label = BASELINE_NAMES.get(model, _name(model)) if model != "m1" else _name(model)
+        label += f" {loss.upper()}" if loss else ""
+        out.setdefault((setting, protocol), {})[label] = means
+    return out
+
+
+def plot_iou_thresholds(rows: list[dict[str, Any]], folder: Path) -> Path | None:
+    """``iou_thresholds.png``: box accuracy against the IoU threshold, one panel per setting
+    (columns) and protocol (rows), one line per model."""
+    curves = iou_curves(rows)
+    if not curves:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    settings = [s for s in SETTING_TITLES if any(k[0] == s for k in curves)]
+    protocols = [p for p in PROTOCOLS if any(k[1] == p for k in curves)]
+    fig, axes = plt.subplots(len(protocols), len(settings), squeeze=False, layout="constrained",
+                             figsize=(4.5 * len(settings), 3.5 * len(protocols)))
+    for i, protocol in enumerate(protocols):
+        for j, setting in enumerate(settings):
+            ax = axes[i][j]
+            for label, means in curves.get((setting, protocol), {}).items():
+                ax.plot(IOU_THRESHOLDS, means, marker="o", label=label)
+            ax.set_title(f"{SETTING_TITLES[setting]}\n{protocol}-wise", fontsize=9)
+            ax.set_xlabel("IoU threshold")
+            ax.set_xticks(IOU_THRESHOLDS)
+            ax.set_ylim(0, 1.02)
+            if j == 0:
+                ax.set_ylabel("box accuracy")
+            ax.legend(fontsize=7)
+    path = folder / "iou_thresholds.png"
     with atomic_output(path, force=True) as tmp:
         fig.savefig(tmp, format="png", dpi=100, bbox_inches="tight")
     plt.close(fig)
