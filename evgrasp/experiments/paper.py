@@ -169,12 +169,12 @@ GRASP_NETS = {
 #: CSA-AIncepNet (``m1``); ``jacc`` are the Jaccard accuracies at IoU 0.25/0.30/0.35/0.40, and
 #: ``params_m`` Table IX's parameter counts. Table IX prints DarkNet's mean IoU and Jaccard@0.25
 #: as "0.0.3279" and "0.0.3871": read as 0.3279 and 0.3871 (its LE, 0.6721, is 1 - 0.3279)
-_BASELINE_COLS = ("acc", "precision", "recall", "f1", "miou", "le", "jacc@0.25", "jacc@0.30",
-                  "jacc@0.35", "jacc@0.40")
+BASELINE_COLUMNS = ("acc", "precision", "recall", "f1", "miou", "le", "jacc@0.25", "jacc@0.30",
+                    "jacc@0.35", "jacc@0.40")
 
 
 def _rows(values: dict[str, tuple]) -> dict[str, dict[str, float]]:
-    return {m: dict(zip(_BASELINE_COLS, v, strict=True)) for m, v in values.items()}
+    return {m: dict(zip(BASELINE_COLUMNS, v, strict=True)) for m, v in values.items()}
 
 
 TABLE_VIII = _rows({

@@ -130,7 +130,8 @@ def _paper(value: float | None) -> str:
 def _name(model: str) -> str:
     return {"m1": "M-1", "m2": "M-2", "m3": "M-3", "m4": "M-4", "m5": "M-5",
             "csa_aincepnet": "Proposed", "csa_aincepnet_cls": "Object Recognition",
-            "csa_aincepnet_box": "Grasping Position"}.get(model, model)
+            "csa_aincepnet_box": "Grasping Position", "convnext": "ConvNeXt",
+            "darknet": "DarkNet", "densenet": "DenseNet", "vgg16": "VGG16"}.get(model, model)
 
 
 def table_iii(rows: list[dict[str, Any]], protocol: str, models: Sequence[str],
@@ -201,9 +202,7 @@ def table_baselines(rows: list[dict[str, Any]], protocol: str, setting: str,
                     reference: dict) -> list[str]:
     """Tables VIII / IX: Model | Accuracy | Precision | Recall | F1 | Mean IoU | LE | Jaccard
     at 25-40 % | Parameters, for the runs of ``setting``."""
-
-    cols = ("acc", "precision", "recall", "f1", "miou", "le", "jacc@0.25", "jacc@0.30",
-            "jacc@0.35", "jacc@0.40")
+    cols = paper.BASELINE_COLUMNS
     lines = ["| Model | Accuracy | Precision | Recall | F1-Score | Mean IoU | LE | Jaccard 25% | "
              "30% | 35% | 40% | Parameters |", "|---|" + "---|" * (len(cols) + 1)]
     by = group([r for r in rows if r.get("protocol") == protocol
@@ -217,13 +216,9 @@ def table_baselines(rows: list[dict[str, Any]], protocol: str, setting: str,
         params = mine[0].get("parameters")
         p = f"{params / 1e6:.2f} M" if params else "–"
         p += f" ({ref['params_m']} M)" if "params_m" in ref else ""
-        lines.append(f"| {BASELINE_NAMES.get(model, model)} | " + " | ".join(cells)
-                     + f" | {p} |")
+        name = "CSA-AIncepNet (Proposed)" if model == "m1" else _name(model)
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {p} |")
     return lines
-
-
-BASELINE_NAMES = {"convnext": "ConvNeXt", "darknet": "DarkNet", "densenet": "DenseNet",
-                  "vgg16": "VGG16", "m1": "CSA-AIncepNet (Proposed)"}
 
 GRASP_KEYS = ("test/grasp_acc@0.25", "test/grasp_acc@0.30", "test/grasp_acc@0.35",
               "test/grasp_acc@0.40")
@@ -317,9 +312,8 @@ def cornell_sections(plan: Plan, rows: list[dict[str, Any]]) -> list[str]:
 def write_report(plan: Plan, folder: Path, seconds: dict[str, float] | None = None,
                  wall: float | None = None, jobs: int = 1) -> Path:
     """``results.csv``, ``report.md``, ``iou_thresholds.png`` (and the repeats' ``curves.png``)
-    from the finished
-    tests in ``folder``; ``seconds`` per step run this time, ``wall`` their wall time with
-    ``jobs`` at once."""
+    from the finished tests in ``folder``; ``seconds`` per step run this time, ``wall`` their
+    wall time with ``jobs`` at once."""
     from evgrasp.hardware import machine_line
 
     rows = collect(plan, folder)
@@ -422,6 +416,24 @@ def write_report(plan: Plan, folder: Path, seconds: dict[str, float] | None = No
     return path
 
 
+def _pyplot():
+    """matplotlib.pyplot on the file-only Agg backend (reports are written without a screen)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save_png(fig, path: Path) -> Path:
+    """Write ``fig`` to ``path`` as PNG, whole or not at all, and free it."""
+    with atomic_output(path, force=True) as tmp:
+        fig.savefig(tmp, format="png", dpi=100, bbox_inches="tight")
+    _pyplot().close(fig)
+    return path
+
+
 def epoch_curves(metrics_csv: Path) -> dict[str, list[float]]:
     """``train/loss_epoch`` and ``val/loss`` per epoch from a run's CSVLogger metrics.csv."""
     curves: dict[str, dict[int, float]] = {"train/loss_epoch": {}, "val/loss": {}}
@@ -443,11 +455,7 @@ def plot_repeats(plan: Plan, folder: Path) -> Path | None:
                           for r in runs) if "val/loss" in c]
     if not curves:
         return None
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     for ax, key in zip(axes, ("train/loss_epoch", "val/loss"), strict=True):
         series = [c[key] for c in curves if key in c]
@@ -463,11 +471,7 @@ def plot_repeats(plan: Plan, folder: Path) -> Path | None:
         ax.set_xlabel("epoch")
         ax.set_title(key)
         ax.legend()
-    path = folder / "curves.png"
-    with atomic_output(path, force=True) as tmp:
-        fig.savefig(tmp, format="png", dpi=100, bbox_inches="tight")
-    plt.close(fig)
-    return path
+    return _save_png(fig, folder / "curves.png")
 
 
 IOU_THRESHOLDS = (0.25, 0.30, 0.35, 0.40)
@@ -483,8 +487,7 @@ def iou_curves(rows: list[dict[str, Any]]) -> dict[tuple[str, str], dict[str, li
         means = [stats_of(mine, k).get("mean") for k in keys]
         if any(m is None for m in means):
             continue
-        label = BASELINE_NAMES.get(model, _name(model)) if model != "m1" else _name(model)
-        label += f" {loss.upper()}" if loss else ""
+        label = _name(model) + (f" {loss.upper()}" if loss else "")
         out.setdefault((setting, protocol), {})[label] = means
     return out
 
@@ -495,11 +498,7 @@ def plot_iou_thresholds(rows: list[dict[str, Any]], folder: Path) -> Path | None
     curves = iou_curves(rows)
     if not curves:
         return None
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
     settings = [s for s in SETTING_TITLES if any(k[0] == s for k in curves)]
     protocols = [p for p in PROTOCOLS if any(k[1] == p for k in curves)]
     fig, axes = plt.subplots(len(protocols), len(settings), squeeze=False, layout="constrained",
@@ -516,8 +515,4 @@ def plot_iou_thresholds(rows: list[dict[str, Any]], folder: Path) -> Path | None
             if j == 0:
                 ax.set_ylabel("box accuracy")
             ax.legend(fontsize=7)
-    path = folder / "iou_thresholds.png"
-    with atomic_output(path, force=True) as tmp:
-        fig.savefig(tmp, format="png", dpi=100, bbox_inches="tight")
-    plt.close(fig)
-    return path
+    return _save_png(fig, folder / "iou_thresholds.png")
