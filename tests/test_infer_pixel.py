@@ -444,10 +444,12 @@ def test_export_runs_with_onnx_runtime_like_the_checkpoint(pixel, exported, tmp_
         for a, b in zip(got.grasps, want.grasps, strict=True):
             np.testing.assert_allclose(a[:, 1:], b[:, 1:], atol=1e-3)  # px (and radians)
             np.testing.assert_allclose(a[:, 0], b[:, 0], atol=1e-4)
-    # the CLI: the same CSV from the .onnx as from the .ckpt, within 1e-3 px
-    a = _rows(run_cli("predict", out, pixel["frames"], "--quiet", check=True).stdout)
+    # the CLI: the same CSV from the .onnx as from the .ckpt, within 1e-3 px, in fp32 (`auto`
+    # is bf16 on a CPU with bf16 units, whose rounding moves the toy model's weak peaks)
+    a = _rows(run_cli("predict", out, pixel["frames"], "--precision", "fp32", "--quiet",
+                      check=True).stdout)
     b = _rows(run_cli("predict", pixel["ckpt"], pixel["frames"], "--runtime", "torch",
-                      "--quiet", check=True).stdout)
+                      "--precision", "fp32", "--quiet", check=True).stdout)
     assert_same_grasps(a, b, px=1e-3)
     assert_clean_error(run_cli("export", pixel["ckpt"], tmp_path / "q.onnx", "--int8-dense"),
                        "--int8-dense", "pixel-wise grasp detector has none")
