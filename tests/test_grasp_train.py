@@ -41,7 +41,8 @@ def toy_setup(tmp_path_factory):
                      multi_grasp=True)
     tiny = root / "tiny.yaml"
     tiny.write_text(yaml.safe_dump({
-        "model": {"input_size": 64, "model_options": {"channel_size": 8}, "lr": 0.003},
+        "model": {"input_size": 64, "model_options": {"channel_size": 8}, "lr": 0.003,
+                  "channels_last": True},
         "trainer": {"max_epochs": 4, "default_root_dir": str(root / "run"),
                     "logger": [{"class_path": "pytorch_lightning.loggers.CSVLogger",
                                 "init_args": {"save_dir": str(root / "logs"), "name": "px"}}]},
@@ -72,7 +73,7 @@ def test_fit_logs_the_rectangle_metric_and_learns(trained):
     assert ckpt[TASK_KEY] == TASK
     hp = ckpt["hyper_parameters"]
     assert hp["channels"] == ["frequency", "sae", "lif"] and hp["input_size"] == 64
-    assert hp["max_width_px"] > 0 and hp["decode"]["top_k"] >= 1
+    assert hp["max_width_px"] > 0 and hp["decode"]["top_k"] >= 1 and hp["channels_last"] is True
     assert "val/grasp_acc@0.25" in str(ckpt["callbacks"])  # what the checkpoint monitored
 
 
@@ -116,6 +117,23 @@ def test_bad_pixel_configs(toy_setup, tmp_path, args, message):
     proc = run_cli("fit", "--config", GRCONVNET, "--config", toy_setup["tiny"], "--data.frames",
                    toy_setup["frames"], *args, cwd=tmp_path)
     assert_clean_error(proc, message)
+
+
+@pytest.mark.parametrize("model, in_channels, size", [("grconvnet", 3, 32), ("ggcnn", 1, 36)])
+def test_channels_last_computes_the_same_maps(model, in_channels, size):
+    torch.manual_seed(0)
+    plain = PixelGraspModule(model=model, in_channels=in_channels, input_size=size).eval()
+    nhwc = PixelGraspModule(model=model, in_channels=in_channels, input_size=size,
+                            channels_last=True).eval()
+    nhwc.load_state_dict(plain.state_dict())
+    conv = next(m for m in nhwc.net.modules() if isinstance(m, torch.nn.Conv2d))
+    assert conv.weight.is_contiguous(memory_format=torch.channels_last)
+    x = torch.rand(2, in_channels, size, size)
+    with torch.no_grad():
+        a, b = plain(x), nhwc(x)
+    for k in ("q", "cos", "sin", "width"):
+        torch.testing.assert_close(a[k], b[k], rtol=1e-4, atol=1e-5)
+    assert nhwc.hparams.channels_last is True and plain.hparams.channels_last is False
 
 
 def test_grasp_pixel_weight_is_a_weighted_mean_of_the_angle_and_width_losses():

@@ -35,7 +35,7 @@ PIXEL_DATA_TO_MODEL = ("in_channels", "channels", "sensor_size", "encoder", "max
 #: pixel-wise hyperparameters that define the network and its decoding (from --ckpt_path)
 PIXEL_CKPT_MODEL_KEYS = ("model", "model_options", "input_size", "loss", "loss_weights",
                          "aux_weight", "grasp_pixel_weight", "lr", "decode", "iou_thresholds",
-                         "angle_thresholds_deg")
+                         "angle_thresholds_deg", "channels_last")
 #: ``checkpoint["evgrasp_task"]`` of a pixel-wise checkpoint (evgrasp.training.pixel_module.TASK)
 PIXEL_TASK = "pixel-grasp"
 

@@ -73,6 +73,8 @@ class PixelGraspModule(pl.LightningModule):
     ``in_channels``, ``channels``, ``input_size``, ``sensor_size``, ``encoder`` and
     ``max_width_px`` come from the data module (the CLI links them); ``decode`` holds the
     :class:`~evgrasp.grasp.maps.DecodeConfig` fields used for the metric and by inference.
+    ``channels_last`` keeps the network's weights and inputs in the NHWC layout, which oneDNN's
+    CPU convolutions run faster (the same maps; BENCHMARKS.md, "Training throughput").
     """
 
     def __init__(self, model: str = "grconvnet", in_channels: int = 4,
@@ -84,7 +86,7 @@ class PixelGraspModule(pl.LightningModule):
                  aux_weight: float = 1.0, grasp_pixel_weight: float = 0.0, lr: float = 1e-3,
                  decode: dict[str, Any] | None = None,
                  iou_thresholds: list[float] | None = None,
-                 angle_thresholds_deg: list[float] | None = None,
+                 angle_thresholds_deg: list[float] | None = None, channels_last: bool = False,
                  precision: str | None = None, precision_reason: str | None = None):
         super().__init__()
         if loss not in LOSSES:
@@ -111,8 +113,9 @@ class PixelGraspModule(pl.LightningModule):
             "lr": float(lr), "decode": asdict(decode_cfg),
             "iou_thresholds": [float(t) for t in (iou_thresholds or IOU_THRESHOLDS)],
             "angle_thresholds_deg": [float(a) for a in (angle_thresholds_deg or ANGLE_THRESHOLDS_DEG)],
-            "precision": precision, "precision_reason": precision_reason})
-        self.net = net
+            "channels_last": bool(channels_last), "precision": precision, "precision_reason": precision_reason})
+        self.memory_format = torch.channels_last if channels_last else torch.contiguous_format
+        self.net = net.to(memory_format=self.memory_format)
         self.decode_cfg = decode_cfg
         self.accuracy = torch.nn.ModuleDict({
             s: GraspAccuracy(self.hparams.iou_thresholds, self.hparams.angle_thresholds_deg)
@@ -120,7 +123,7 @@ class PixelGraspModule(pl.LightningModule):
 
     def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
         """Inputs (B, C, S, S) -> the maps ``{"q", "cos", "sin", "width"}`` (B, 1, S, S)."""
-        return self.net(x)
+        return self.net(x.contiguous(memory_format=self.memory_format))
 
     def setup(self, stage: str) -> None:
         choice = getattr(self.trainer, "precision_choice", None)
