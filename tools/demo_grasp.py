@@ -69,6 +69,17 @@ def trained_epochs(run_dir: Path) -> int | None:
     return len(epochs)
 
 
+def augmented(run_dir: Path) -> bool | None:
+    """``data.augment`` of the run's merged config (``config.yaml``, which the CLI writes), None
+    without one."""
+    import yaml
+
+    config = run_dir / "config.yaml"
+    if not config.exists():
+        return None
+    return bool(((yaml.safe_load(config.read_text()) or {}).get("data") or {}).get("augment"))
+
+
 def events_step(out: Path, a: argparse.Namespace) -> dict:
     frames = event_frames(out, a)
     edir = out / "events"
@@ -81,7 +92,12 @@ def events_step(out: Path, a: argparse.Namespace) -> dict:
     ckpt = edir / "checkpoints" / "best.ckpt"
     metrics = test(EVENTS, frames, ckpt, edir / "metrics.json",
                    ["--trainer.default_root_dir", str(edir)])
-    return {**metrics, "frames": str(frames), "epochs": trained_epochs(edir)}
+    from evgrasp.cli.train import read_pixel_hparams
+
+    hp = read_pixel_hparams(ckpt)
+    return {**metrics, "frames": str(frames), "epochs": trained_epochs(edir),
+            "precision": hp.get("precision"), "precision_reason": hp.get("precision_reason"),
+            "augment": augmented(edir)}
 
 
 def cornell_step(out: Path, a: argparse.Namespace) -> dict | None:
@@ -117,13 +133,14 @@ def cornell_step(out: Path, a: argparse.Namespace) -> dict | None:
 
 def write_report(out: Path, events: dict, cornell: dict | None, wall_s: float) -> Path:
     lines = ["# The oriented-grasp demo", "", machine_line(), "",
-             f"Wall time: {wall_s / 60:.1f} min.", "",
+             f"Wall time: {wall_s / 60:.1f} min (summed over the runs that finished in this folder).", "",
              "Top-1 grasp per image, rectangle metric: correct when IoU > t with some ground-truth "
              "rectangle and the angle differs by less than the angle threshold.", "",
              "## GR-ConvNet on event frames (recordings never seen in training)", "",
              f"Frames: `{events['frames']}`, {events['n_test_frames']} test frames; protocol: "
              f"{events['protocol']}; {events.get('epochs')} epochs in the time budget of "
-             "configs/grasp/demo.yaml.", "", "| IoU > | 30 deg | 20 deg | 10 deg |", "|---|---|---|---|"]
+             f"configs/grasp/demo.yaml, training frames augmented: {events.get('augment')}; precision "
+             f"{events.get('precision')} ({events.get('precision_reason')}).", "", "| IoU > | 30 deg | 20 deg | 10 deg |", "|---|---|---|---|"]
     for t in ("0.25", "0.30", "0.35", "0.40"):
         row = [events.get(f"test/grasp_acc@{t}"), events.get(f"test/grasp_acc@{t}/20deg"),
                events.get(f"test/grasp_acc@{t}/10deg")]
@@ -142,6 +159,15 @@ def write_report(out: Path, events: dict, cornell: dict | None, wall_s: float) -
     with atomic_output(target, force=True) as tmp:
         tmp.write_text("\n".join(lines) + "\n")
     return target
+
+
+def earlier_wall_s(metrics: Path) -> float:
+    """The wall time of the runs that finished in this folder before (0 without a readable
+    ``metrics.json``): a run picked up again reports the time of all of them, not its own."""
+    try:
+        return float(json.loads(metrics.read_text()).get("wall_s", 0.0))
+    except (OSError, ValueError, TypeError, AttributeError):
+        return 0.0
 
 
 def main() -> int:
@@ -164,9 +190,10 @@ def main() -> int:
     t0 = time.perf_counter()
     out: Path = a.out.resolve()
     out.mkdir(parents=True, exist_ok=True)
+    earlier = earlier_wall_s(out / "metrics.json")
     events = events_step(out, a)
     cornell = None if a.no_cornell else cornell_step(out, a)
-    wall = time.perf_counter() - t0
+    wall = earlier + time.perf_counter() - t0
     metrics = {"events": events, "cornell": cornell, "wall_s": round(wall, 1)}
     with atomic_output(out / "metrics.json", force=True) as tmp:
         tmp.write_text(json.dumps(metrics, indent=2) + "\n")
