@@ -27,6 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tools"))
 
 from demo import fit, loggers, run  # noqa: E402
+from demo_report import run_facts  # noqa: E402
 
 from evgrasp.hardware import machine_line  # noqa: E402
 from evgrasp.utils import atomic_output  # noqa: E402
@@ -92,11 +93,9 @@ def events_step(out: Path, a: argparse.Namespace) -> dict:
     ckpt = edir / "checkpoints" / "best.ckpt"
     metrics = test(EVENTS, frames, ckpt, edir / "metrics.json",
                    ["--trainer.default_root_dir", str(edir)])
-    from evgrasp.cli.train import read_pixel_hparams
-
-    hp = read_pixel_hparams(ckpt)
+    facts = run_facts(ckpt)
     return {**metrics, "frames": str(frames), "epochs": trained_epochs(edir),
-            "precision": hp.get("precision"), "precision_reason": hp.get("precision_reason"),
+            "precision": facts["precision"], "precision_reason": facts["precision_reason"],
             "augment": augmented(edir)}
 
 
