@@ -39,11 +39,13 @@ HEADLINE = "test/grasp_acc@0.25"
 
 
 def event_frames(out: Path, a: argparse.Namespace) -> Path:
-    """The demo's frames file, or a smaller synthetic set of the same generator."""
+    """The demo's frames file, or a smaller synthetic set of the same generator; frames made
+    here by an earlier run are kept, so that a run picked up again (after `make demo` made its
+    frames) tests and reports the frames it trained on."""
     shared = ROOT / "runs" / "demo" / "frames.h5"
-    if shared.exists() and not a.own_frames:
-        return shared
     synth, frames = out / "synth", out / "frames.h5"
+    if shared.exists() and not a.own_frames and not frames.exists():
+        return shared
     run("synth", synth, "--classes", a.classes, "--recordings-per-class", a.recordings_per_class,
         "--seconds", a.seconds, "--seed", 0, "--domain", "egrasp", "--jobs", a.jobs)
     if not frames.exists():
